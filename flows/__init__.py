@@ -1,0 +1,1 @@
+"""Wiring: stages build graphs of task nodes; the runner keys, caches and schedules them on dask."""

@@ -1,0 +1,360 @@
+"""The `reclothe` command line. Parses, validates, hands over to flows; no algorithms here."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from flows import sequences as seqs
+from flows.progress import RichProgress
+from flows.registry import STAGES, stage_names
+from flows.run import NodeFailed, Runner
+from schemas.errors import ReclotheError, StoreError
+from store import Store
+
+DEFAULT_STORE = ".reclothe/store"
+DEFAULT_OUT = "out"
+
+app = typer.Typer(
+    name="reclothe",
+    help=(
+        "Re-dress actors in monocular video with simulated garments.\n\n"
+        "Every stage is a graph of cached, content-addressed tasks: re-running after an edit "
+        "recomputes only what the edit touches.\n\n"
+        "Example: [bold]reclothe augment yoga[/]   or   [bold]reclothe augment --video clip.mp4[/]"
+    ),
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    add_completion=False,
+    pretty_exceptions_show_locals=False,
+)
+out_console = Console()
+err = Console(stderr=True)
+F = TypeVar("F", bound=Callable[..., Any])
+
+StoreOpt = Annotated[str, typer.Option("--store", envvar="RECLOTHE_STORE", help="store root: a folder or an fsspec URL")]
+OutOpt = Annotated[Path, typer.Option("--out", envvar="RECLOTHE_OUT", help="results folder; <out>/<SEQ>/ per sequence")]
+SchedOpt = Annotated[str, typer.Option(
+    "--scheduler", envvar="RECLOTHE_SCHEDULER",
+    help="'processes' (local worker processes), 'sync' (this process, for debugging) or a dask address tcp://HOST:PORT",
+)]
+WorkersOpt = Annotated[int | None, typer.Option("--workers", min=1, help="local worker processes (default: CPU count)")]
+VideoOpt = Annotated[Path | None, typer.Option("--video", help="any video file OpenCV/FFmpeg reads, or a folder of frames")]
+SeqDirOpt = Annotated[Path | None, typer.Option("--sequences", envvar="RECLOTHE_SEQUENCES", help="folder of sequence specs")]
+StageOpt = Annotated[str | None, typer.Option("--stage", help=f"stop after this stage: {', '.join(stage_names())}")]
+
+
+def _fail(message: str, code: int) -> None:
+    err.print(f"[bold red]error:[/] {message}", highlight=False, markup=True, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _sequence(name: str | None, video: Path | None, seq_dir: Path | None) -> seqs.Sequence:
+    if (name is None) == (video is None):
+        _fail("give a sequence name (see `reclothe sequences`) or --video PATH, not both or neither", 2)
+    if video is not None:
+        if not video.exists():
+            _fail(f"--video {video}: no such file or folder", 2)
+        return seqs.from_path(video, seq_dir)
+    return seqs.load(name, seq_dir)
+
+
+def _store(root: str, *, write: bool) -> Store:
+    store = Store(root)
+    if write:
+        store.check_writable()
+    return store
+
+
+def _check_stage(stage: str | None) -> None:
+    if stage is not None and stage not in stage_names():
+        _fail(f"--stage {stage!r} is not a stage; stages are {', '.join(stage_names())}", 2)
+
+
+def _guard(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except NodeFailed as exc:
+        _fail(f"node [bold]{exc.node}[/] failed: {type(exc.error).__name__}: {exc.error}", 1)
+    except ReclotheError as exc:
+        _fail(str(exc), exc.exit_code)
+    except KeyboardInterrupt:
+        err.print("interrupted: completed nodes are kept; run again to resume")
+        raise typer.Exit(130) from None
+
+
+def _runner(store: Store, scheduler: str, workers: int | None, quiet: bool) -> Runner:
+    def show(link: str) -> None:
+        if not quiet:
+            err.print(f"dask dashboard: {link}")
+
+    return Runner(store, scheduler=scheduler, workers=workers, on_dashboard=show)
+
+
+@app.command()
+def augment(
+    seq: Annotated[str | None, typer.Argument(help="sequence name: sequences/SEQ.yaml")] = None,
+    video: VideoOpt = None,
+    stage: StageOpt = None,
+    store: StoreOpt = DEFAULT_STORE,
+    out: OutOpt = Path(DEFAULT_OUT),
+    scheduler: SchedOpt = "processes",
+    workers: WorkersOpt = None,
+    sequences: SeqDirOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+) -> None:
+    """Run the pipeline on a sequence; results go to OUT/SEQ/, intermediate arrays to the store.
+
+    Example: [bold]reclothe augment yoga[/]  ·  [bold]reclothe augment --video clip.mp4 --workers 2[/]
+    ·  [bold]reclothe augment yoga --scheduler tcp://127.0.0.1:8786[/]
+    """
+
+    def go() -> None:
+        _check_stage(stage)
+        sequence = _sequence(seq, video, sequences)
+        st = _store(store, write=True)
+        progress = None if quiet else RichProgress(err, label=sequence.name)
+        with _runner(st, scheduler, workers, quiet) as runner:
+            from flows.pipeline import augment as run_augment
+
+            try:
+                _, summary = run_augment(sequence, st, runner, out_dir=out / sequence.name, stage=stage, progress=progress)
+            finally:
+                if progress is not None:
+                    progress.close()
+        out_console.print(
+            f"[bold]{sequence.name}[/]: {summary['nodes']} nodes, {summary['cache_hits']} cached, "
+            f"{summary['computed']} computed in {summary['wall_s']:.1f} s"
+        )
+        for f in summary["outputs"]:
+            out_console.print(f"  wrote {f}")
+
+    _guard(go)
+
+
+@app.command()
+def status(
+    seq: Annotated[str | None, typer.Argument(help="sequence name")] = None,
+    video: VideoOpt = None,
+    explain: Annotated[str | None, typer.Option("--explain", help="node id: say what changed since it was computed")] = None,
+    stage: StageOpt = None,
+    store: StoreOpt = DEFAULT_STORE,
+    sequences: SeqDirOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the counts as JSON")] = False,
+) -> None:
+    """Per stage and task: how many nodes are cached, stale or missing. Computes keys only; runs nothing.
+
+    Example: [bold]reclothe status yoga[/]  ·  [bold]reclothe status yoga --explain ingest/decode/000000-000023[/]
+    """
+
+    def go() -> None:
+        from flows.status import explain as explain_node
+        from flows.status import plan, summarise
+
+        _check_stage(stage)
+        sequence = _sequence(seq, video, sequences)
+        st = _store(store, write=False)
+        if explain:
+            try:
+                for line in explain_node(sequence, st, explain, stage):
+                    out_console.print(line, highlight=False, markup=False)
+            except KeyError as exc:
+                _fail(str(exc.args[0]), 2)
+            return
+        ctx, statuses = plan(sequence, st, stage)
+        rows = summarise(statuses)
+        if as_json:
+            out_console.print_json(json.dumps({
+                "sequence": sequence.name,
+                "tasks": [{"stage": s, "task": t, "cached": c, "stale": sl, "missing": m} for s, t, c, sl, m in rows],
+                "blocked": ctx.blocked,
+            }))
+            return
+        table = Table(title=f"{sequence.name} — store {st.url}")
+        for col in ("stage", "task", "cached", "stale", "missing"):
+            table.add_column(col, justify="right" if col in ("cached", "stale", "missing") else "left")
+        for s, t, c, sl, m in rows:
+            table.add_row(s, t, str(c), f"[yellow]{sl}[/]" if sl else "0", f"[red]{m}[/]" if m else "0")
+        out_console.print(table)
+        for s, why in ctx.blocked.items():
+            out_console.print(f"[dim]{s}: more nodes follow once the listed ones run ({why})[/]")
+        stale = [x.id for x in statuses if x.state == "stale"][:1]
+        if stale:
+            out_console.print(f"[dim]why stale: reclothe status {sequence.name} --explain {stale[0]}[/]")
+
+    _guard(go)
+
+
+@app.command()
+def show(
+    key: Annotated[str, typer.Argument(help="a recipe key or content digest, or a unique prefix of one (6+ hex)")],
+    store: StoreOpt = DEFAULT_STORE,
+    depth: Annotated[int, typer.Option("--depth", min=0, help="levels of lineage to print")] = 3,
+) -> None:
+    """Print an artifact's manifest and lineage: task, params, inputs and where they came from.
+
+    Example: [bold]reclothe show 3fa2c1[/]
+    """
+
+    def go() -> None:
+        st = _store(store, write=False)
+        if len(key) < 6:
+            _fail(f"give at least 6 hex characters of a key or digest, got {key!r}", 2)
+        try:
+            found = st.find(key)
+        except ValueError as exc:
+            _fail(str(exc), 2)
+        if not found:
+            _fail(f"nothing in {st.url} starts with {key}", 1)
+        if len(found) > 1:
+            _fail(f"{key} is ambiguous: {', '.join(k[:16] for _, k in found[:8])}", 2)
+        kind, full = found[0]
+        keys = [full] if kind == "key" else st.producers(full)
+        if kind == "digest":
+            art = st.read(full)
+            out_console.print(f"[bold]content {full}[/]")
+            for name, a in art.arrays.items():
+                out_console.print(f"  array {name}: shape {tuple(a.shape)} {a.dtype}")
+            if not keys:
+                out_console.print("  no recipe in this store produced it")
+        for k in keys:
+            _print_lineage(st, k, depth, 0)
+
+    _guard(go)
+
+
+def _print_lineage(st: Store, key: str, depth: int, level: int) -> None:
+    m = st.manifest(key)
+    pad = "  " * level
+    if m is None:
+        out_console.print(f"{pad}key {key[:16]}: not in this store")
+        return
+    out_console.print(f"{pad}[bold]{m.node}[/] key {key}", highlight=False)
+    out_console.print(f"{pad}  task {m.recipe.task} v{m.recipe.version}  ({m.wall_s:.3f} s on {m.host}, {m.created})", highlight=False)
+    if m.recipe.params:
+        out_console.print(f"{pad}  params {json.dumps(m.recipe.params)[:300]}", highlight=False)
+    for name, path in m.files.items():
+        out_console.print(f"{pad}  file {name}: {path} ({m.recipe.files.get(name, '')[:12]})", highlight=False)
+    if m.recipe.edits:
+        out_console.print(f"{pad}  edits {json.dumps(m.recipe.edits)[:300]}", highlight=False)
+    if m.recipe.libraries:
+        out_console.print(f"{pad}  libraries {m.recipe.libraries}", highlight=False)
+    for name, o in m.outputs.items():
+        arrays = ", ".join(f"{a}{list(i.shape)} {i.dtype}" for a, i in o.arrays.items())
+        out_console.print(f"{pad}  -> {name}: {o.digest[:16]}  {arrays}", highlight=False)
+    for name, lin in m.inputs.items():
+        out_console.print(f"{pad}  <- {name}: {lin.node}:{lin.output} {lin.digest[:16]}", highlight=False)
+        if level + 1 < depth and lin.key:
+            _print_lineage(st, lin.key, depth, level + 2)
+
+
+@app.command()
+def gc(
+    store: StoreOpt = DEFAULT_STORE,
+    prune: Annotated[bool, typer.Option("--prune", help="also drop results no sequence's latest run uses")] = False,
+    grace: Annotated[float, typer.Option("--grace", min=0, help="keep anything younger than this many seconds")] = 3600.0,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="report, delete nothing")] = False,
+) -> None:
+    """Delete store content that no result refers to (and, with --prune, results of old runs).
+
+    Example: [bold]reclothe gc --prune --dry-run[/]
+    """
+
+    def go() -> None:
+        st = _store(store, write=not dry_run)
+        rep = st.gc(prune_refs=prune, grace_s=grace, dry_run=dry_run)
+        verb = "would free" if dry_run else "freed"
+        out_console.print(
+            f"{verb} {rep.bytes_freed / 2**20:.1f} MiB: {rep.contents_removed} contents, {rep.refs_removed} refs, "
+            f"{rep.tmp_removed} temporary writes; kept {rep.kept_refs} refs, {rep.kept_contents} contents"
+        )
+
+    _guard(go)
+
+
+@app.command(name="eval")
+def eval_(
+    seq: Annotated[str | None, typer.Argument(help="sequence name")] = None,
+    video: VideoOpt = None,
+    stage: StageOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one flat JSON object of numbers")] = False,
+    store: StoreOpt = DEFAULT_STORE,
+    scheduler: SchedOpt = "processes",
+    workers: WorkersOpt = None,
+    sequences: SeqDirOpt = None,
+) -> None:
+    """Score a stage (or all) against ground truth; computes what is missing first.
+
+    Example: [bold]reclothe eval yoga --stage segment --json[/]
+    """
+
+    def go() -> None:
+        from flows.pipeline import evaluate
+
+        _check_stage(stage)
+        sequence = _sequence(seq, video, sequences)
+        st = _store(store, write=True)
+        progress = None if as_json else RichProgress(err, label=sequence.name)
+        with _runner(st, scheduler, workers, as_json) as runner:
+            try:
+                metrics = evaluate(sequence, st, runner, stage=stage, progress=progress)
+            finally:
+                if progress is not None:
+                    progress.close()
+        if as_json:
+            sys.stdout.write(json.dumps(metrics, sort_keys=True) + "\n")
+        else:
+            table = Table(title=f"{sequence.name}: {stage or 'all stages'}")
+            table.add_column("metric")
+            table.add_column("value", justify="right")
+            for k, v in metrics.items():
+                table.add_row(k, f"{v:.6g}" if isinstance(v, float) else str(v))
+            out_console.print(table)
+
+    _guard(go)
+
+
+@app.command(name="sequences")
+def list_sequences(sequences: SeqDirOpt = None) -> None:
+    """List the sequence specs in sequences/ (or --sequences DIR).
+
+    Example: [bold]reclothe sequences[/]
+    """
+    d = seqs.sequences_dir(sequences)
+    names = seqs.known(d)
+    if not names:
+        out_console.print(f"no sequence specs in {d}")
+    for n in names:
+        try:
+            s = seqs.load(n, d)
+            out_console.print(f"{n}\t{s.spec.source.kind}\t{s.spec.description}", highlight=False)
+        except ReclotheError as exc:
+            out_console.print(f"{n}\t[red]invalid[/]: {str(exc).splitlines()[0]}")
+
+
+@app.command()
+def stages() -> None:
+    """List the pipeline's stages in order.
+
+    Example: [bold]reclothe stages[/]
+    """
+    for s in STAGES:
+        out_console.print(f"{s.name}\t{s.description}")
+
+
+def main() -> None:
+    logging.basicConfig(level=os.environ.get("RECLOTHE_LOG", "WARNING").upper(), format="%(levelname)s %(name)s: %(message)s")
+    app()
+
+
+if __name__ == "__main__":
+    main()

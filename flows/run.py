@@ -1,0 +1,299 @@
+"""The runner: key every node, skip what the store has, submit only the rest to dask.
+
+Keys are computed in graph order as soon as a node's inputs have content digests. A node
+whose key is in the store is a cache hit; otherwise it is submitted. When it completes its
+outputs' digests are known and its dependents are keyed in turn, so an upstream node that
+recomputes to identical bytes leaves its dependents cached (early cutoff).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from flows.graph import Graph, Node
+from flows.recipe import build_recipe, recipe_key
+from flows.worker import execute
+from schemas.errors import ReclotheError
+from schemas.manifest import Recipe
+from store import Store
+
+log = logging.getLogger(__name__)
+
+
+class NodeFailed(ReclotheError):
+    def __init__(self, node: str, error: BaseException):
+        self.node = node
+        self.error = error
+        super().__init__(f"node {node} failed: {type(error).__name__}: {error}")
+
+
+@dataclass
+class RunResult:
+    digests: dict[str, dict[str, str]] = field(default_factory=dict)
+    keys: dict[str, str] = field(default_factory=dict)
+    hits: int = 0
+    computed: int = 0
+    total: int = 0
+    wall_s: float = 0.0
+    task_s: float = 0.0
+    failed: dict[str, str] = field(default_factory=dict)
+
+
+class Progress(Protocol):
+    def start(self, total: int) -> None: ...
+    def advance(self, node: Node, hit: bool) -> None: ...
+    def stop(self) -> None: ...
+
+
+class NoProgress:
+    def start(self, total: int) -> None:
+        pass
+
+    def advance(self, node: Node, hit: bool) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+# -- executors ---------------------------------------------------------------------------
+
+
+class SyncExecutor:
+    """Runs nodes in this process, one at a time (`--scheduler sync`: for debugging)."""
+
+    dashboard: str | None = None
+
+    def __init__(self, store_url: str) -> None:
+        self.store_url = store_url
+        self.queue: deque[tuple[str, dict[str, Any]]] = deque()
+
+    def submit(self, node_id: str, payload: dict[str, Any], priority: int) -> None:
+        self.queue.append((node_id, payload))
+
+    def pending(self) -> int:
+        return len(self.queue)
+
+    def next_done(self) -> tuple[str, dict[str, Any] | None, BaseException | None]:
+        node_id, payload = self.queue.popleft()
+        try:
+            return node_id, execute(self.store_url, payload), None
+        except Exception as exc:  # reported by the runner with the node's id
+            return node_id, None, exc
+
+    def close(self) -> None:
+        pass
+
+
+class DaskExecutor:
+    """Submits nodes as dask.distributed futures to a local or remote cluster."""
+
+    def __init__(self, store_url: str, scheduler: str, workers: int | None) -> None:
+        from distributed import Client, LocalCluster, as_completed
+
+        self.store_url = store_url
+        self._cluster = None
+        if not os.environ.get("RECLOTHE_LOG"):
+            logging.getLogger("distributed").setLevel(logging.WARNING)
+        if scheduler == "processes":
+            n = workers or max(1, min(os.cpu_count() or 1, 8))
+            self._cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",
+                silence_logs=logging.ERROR,
+            )
+            self.client = Client(self._cluster)
+        else:
+            self.client = Client(scheduler, timeout="20s")
+        try:
+            self.dashboard = self.client.dashboard_link
+        except Exception:
+            self.dashboard = None
+        self._ac = as_completed()
+        self._ids: dict[str, str] = {}
+        self._n = 0
+
+    def submit(self, node_id: str, payload: dict[str, Any], priority: int) -> None:
+        key = f"{node_id}-{payload['key'][:16]}"
+        fut = self.client.submit(execute, self.store_url, payload, key=key, pure=False, priority=priority)
+        self._ids[fut.key] = node_id
+        self._ac.add(fut)
+        self._n += 1
+
+    def pending(self) -> int:
+        return self._n
+
+    def next_done(self) -> tuple[str, dict[str, Any] | None, BaseException | None]:
+        fut = next(self._ac)
+        self._n -= 1
+        node_id = self._ids.pop(fut.key)
+        try:
+            return node_id, fut.result(), None
+        except Exception as exc:
+            return node_id, None, exc
+        finally:
+            fut.release()
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(store_url: str, scheduler: str, workers: int | None) -> SyncExecutor | DaskExecutor:
+    if scheduler == "sync":
+        return SyncExecutor(store_url)
+    if scheduler == "processes" or scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
+        return DaskExecutor(store_url, scheduler, workers)
+    raise ReclotheError(
+        f"--scheduler must be 'processes' (default), 'sync' or a dask address like tcp://127.0.0.1:8786, got {scheduler!r}"
+    )
+
+
+# -- the runner ---------------------------------------------------------------------------
+
+
+def lineage(node: Node, digests: dict[str, dict[str, str]], keys: dict[str, str]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name, ref in node.inputs.items():
+        refs = ref if isinstance(ref, list) else [ref]
+        for i, r in enumerate(refs):
+            label = f"{name}[{i}]" if isinstance(ref, list) else name
+            out[label] = {"node": r.node, "output": r.output, "digest": digests[r.node][r.output], "key": keys.get(r.node)}
+    return out
+
+
+def payload_for(node: Node, recipe: Recipe, key: str, digests: dict[str, dict[str, str]], keys: dict[str, str]) -> dict[str, Any]:
+    return {
+        "node": node.id,
+        "key": key,
+        "recipe": recipe.model_dump(mode="json"),
+        "files": {k: f.path for k, f in node.files.items()},
+        "outputs": list(node.outputs),
+        "lineage": lineage(node, digests, keys),
+    }
+
+
+class Runner:
+    """Runs graphs against one store with one scheduler (started lazily, only if work is left)."""
+
+    def __init__(
+        self,
+        store: Store,
+        *,
+        scheduler: str = "processes",
+        workers: int | None = None,
+        on_dashboard: Callable[[str], None] | None = None,
+    ) -> None:
+        self.store = store
+        self.scheduler = scheduler
+        self.workers = workers
+        self.on_dashboard = on_dashboard
+        self._executor: SyncExecutor | DaskExecutor | None = None
+        self.recipes: dict[str, Recipe] = {}
+
+    def executor(self) -> SyncExecutor | DaskExecutor:
+        if self._executor is None:
+            self._executor = make_executor(self.store.url, self.scheduler, self.workers)
+            if self._executor.dashboard and self.on_dashboard:
+                self.on_dashboard(self._executor.dashboard)
+        return self._executor
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
+
+    def __enter__(self) -> "Runner":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def key_of(self, node: Node, digests: dict[str, dict[str, str]]) -> str:
+        recipe = build_recipe(node, digests)
+        self.recipes[node.id] = recipe
+        return recipe_key(recipe, node.outputs)
+
+    def run(
+        self,
+        graph: Graph,
+        targets: Iterable[str] | None = None,
+        *,
+        progress: Progress | None = None,
+        known: RunResult | None = None,
+    ) -> RunResult:
+        """Bring `targets` (default: every node) and their inputs into the store."""
+        t_start = time.perf_counter()
+        progress = progress or NoProgress()
+        order = graph.upstream(targets) if targets is not None else list(graph.nodes)
+        res = known if known is not None else RunResult()
+        todo = [nid for nid in order if nid not in res.digests]
+        res.total += len(todo)
+        progress.start(len(todo))
+        position = {nid: i for i, nid in enumerate(order)}
+        waiting: dict[str, int] = {}
+        dependents: dict[str, list[str]] = {}
+        for nid in todo:
+            ups = {d.node for d in graph[nid].deps() if d.node not in res.digests}
+            waiting[nid] = len(ups)
+            for u in ups:
+                dependents.setdefault(u, []).append(nid)
+        ready = deque(nid for nid in todo if waiting[nid] == 0)
+        failure: NodeFailed | None = None
+        in_flight = 0
+
+        def finish(nid: str, outputs: dict[str, str], hit: bool) -> None:
+            res.digests[nid] = outputs
+            if hit:
+                res.hits += 1
+            else:
+                res.computed += 1
+            progress.advance(graph[nid], hit)
+            for dep in dependents.get(nid, ()):
+                waiting[dep] -= 1
+                if waiting[dep] == 0:
+                    ready.append(dep)
+
+        try:
+            while ready or in_flight:
+                while ready and failure is None:
+                    nid = ready.popleft()
+                    node = graph[nid]
+                    key = self.key_of(node, res.digests)
+                    res.keys[nid] = key
+                    ref = self.store.lookup(key)
+                    if ref is not None:
+                        finish(nid, ref.outputs, True)
+                        continue
+                    payload = payload_for(node, self.recipes[nid], key, res.digests, res.keys)
+                    self.executor().submit(nid, payload, priority=-position[nid])
+                    in_flight += 1
+                if failure is not None:
+                    ready.clear()
+                if not in_flight:
+                    break
+                nid, out, err = self.executor().next_done()
+                in_flight -= 1
+                if err is not None:
+                    res.failed[nid] = f"{type(err).__name__}: {err}"
+                    if failure is None:
+                        failure = NodeFailed(nid, err)
+                    continue
+                res.task_s += float(out.get("wall_s", 0.0))
+                finish(nid, out["outputs"], False)
+        finally:
+            progress.stop()
+            res.wall_s += time.perf_counter() - t_start
+        if failure is not None:
+            raise failure
+        return res

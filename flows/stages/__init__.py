@@ -1,0 +1,56 @@
+"""Stage builders: each adds its nodes to the graph and names the outputs later stages read."""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from flows.codec import decode
+from flows.graph import Graph, Node, Out
+from flows.run import Runner, RunResult
+from flows.sequences import Sequence
+from store import Store
+
+
+@dataclass
+class Context:
+    """What a stage builder sees.
+
+    `mode` is "run" (augment: `value()` computes what it needs) or "plan" (status: nothing
+    runs; `value()` returns None when the node is not cached, and the builder stops there).
+    """
+
+    seq: Sequence
+    store: Store
+    runner: Runner
+    mode: str = "run"
+    graph: Graph = field(default_factory=Graph)
+    result: RunResult = field(default_factory=RunResult)
+    outputs: dict[str, Any] = field(default_factory=dict)
+    blocked: dict[str, str] = field(default_factory=dict)
+    progress: Any = None
+
+    def add(self, node: Node) -> Node:
+        return self.graph.add(node)
+
+    def value(self, node_id: str, output: str = "out") -> Any:
+        """The decoded output of a node the graph needs to know to go on (e.g. a frame count)."""
+        node = self.graph[node_id]
+        if node_id not in self.result.digests:
+            if self.mode == "run":
+                self.runner.run(self.graph, [node_id], known=self.result, progress=self.progress)
+            else:
+                if any(d.node not in self.result.digests for d in node.deps()):
+                    return None
+                key = self.runner.key_of(node, self.result.digests)
+                ref = self.store.lookup(key)
+                if ref is None:
+                    return None
+                self.result.keys[node_id] = key
+                self.result.digests[node_id] = ref.outputs
+        hint = typing.get_type_hints(node.task).get("return", Any)
+        return decode(self.store.read(self.result.digests[node_id][output]), hint)
+
+    def read(self, ref: Out, target: Any = Any) -> Any:
+        return decode(self.store.read(self.result.digests[ref.node][ref.output]), target)

@@ -1,0 +1,114 @@
+"""Sequence specs: what footage to process and how to read it.
+
+A spec is a YAML file under `sequences/` (see `sequences/README.md`), e.g.::
+
+    name: taiji
+    source: {kind: video, path: ../../shared/data/real/taiji/taiji.mp4}
+    frames: {start: 0, stop: 120}
+
+Relative paths are relative to the spec file's folder.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+
+#: Horizontal field of view assumed when a sequence gives no intrinsics (degrees).
+DEFAULT_HFOV_DEG = 50.0
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Intrinsics(_Model):
+    """Pinhole intrinsics in pixels (OpenCV convention, origin at the top-left pixel corner)."""
+
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+
+    @classmethod
+    def default_for(cls, width: int, height: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> "Intrinsics":
+        """Square pixels, principal point at the image centre, `hfov_deg` horizontal field of view."""
+        if width <= 0 or height <= 0:
+            raise ValueError(f"frame size must be positive, got {width}x{height}")
+        f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(fx=f, fy=f, cx=width / 2.0, cy=height / 2.0)
+
+    def matrix(self) -> list[list[float]]:
+        return [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
+
+
+class FrameRange(_Model):
+    """Frames `start, start+step, ...` below `stop` (None: to the end), in source frame numbers."""
+
+    start: int = Field(default=0, ge=0)
+    stop: int | None = Field(default=None, ge=1)
+    step: int = Field(default=1, ge=1)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "FrameRange":
+        if self.stop is not None and self.stop <= self.start:
+            raise ValueError(f"stop ({self.stop}) must be greater than start ({self.start})")
+        return self
+
+    def indices(self, available: int) -> list[int]:
+        stop = available if self.stop is None else min(self.stop, available)
+        return list(range(self.start, stop, self.step))
+
+
+class VideoSource(_Model):
+    """Any file OpenCV's FFmpeg backend can decode (mp4, mov, avi, mkv, ...)."""
+
+    kind: Literal["video"] = "video"
+    path: str = Field(min_length=1)
+
+
+class ImageFolderSource(_Model):
+    """A folder of same-sized frames, taken in file-name order."""
+
+    kind: Literal["images"] = "images"
+    path: str = Field(min_length=1)
+    pattern: str = Field(default="*", description="glob of the frame files inside the folder")
+    extensions: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".webp")
+
+
+class SyntheticSource(_Model):
+    """A ground-truth synthetic sequence rendered by tasks/synth from a named recipe."""
+
+    kind: Literal["synthetic"] = "synthetic"
+    recipe: str = Field(pattern=NAME_PATTERN)
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+Source = Annotated[VideoSource | ImageFolderSource | SyntheticSource, Field(discriminator="kind")]
+
+
+class SequenceSpec(_Model):
+    name: str = Field(pattern=NAME_PATTERN)
+    description: str = ""
+    source: Source
+    intrinsics: Intrinsics | None = None
+    frames: FrameRange = FrameRange()
+    fps: float | None = Field(default=None, gt=0, description="overrides the container's frame rate")
+    edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
+
+    @field_validator("edits")
+    @classmethod
+    def _yaml_edits(cls, v: str | None) -> str | None:
+        if v is not None and not v.endswith((".yaml", ".yml")):
+            raise ValueError(f"edits must name a .yaml file, got {v!r}")
+        return v
+
+    def resolve(self, relative: str, base_dir: Path) -> Path:
+        """A path of this spec, made absolute against the spec file's folder."""
+        p = Path(relative).expanduser()
+        return p if p.is_absolute() else (base_dir / p)
