@@ -6,6 +6,7 @@ once its inputs' content digests are known.
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,7 +48,7 @@ class Node:
     id: str
     task: Callable[..., Any]
     stage: str
-    params: TaskParams = field(default_factory=NoParams)
+    params: TaskParams | None = None
     inputs: dict[str, Out | list[Out]] = field(default_factory=dict)
     files: dict[str, FileInput] = field(default_factory=dict)
     edits: dict[str, Any] = field(default_factory=dict)
@@ -70,6 +71,18 @@ class GraphError(ValueError):
     pass
 
 
+def _params_type(node: Node) -> type[TaskParams]:
+    try:
+        hint = typing.get_type_hints(node.task).get("params")
+    except Exception as exc:  # unresolvable annotations are the task author's bug
+        raise GraphError(f"node {node.id!r}: cannot read the type hints of {node.task!r}: {exc}") from None
+    if not (isinstance(hint, type) and issubclass(hint, TaskParams)):
+        raise GraphError(
+            f"node {node.id!r}: task {node.task.__name__} must take `params: <a TaskParams subclass>`, got {hint!r}"
+        )
+    return hint
+
+
 class Graph:
     def __init__(self) -> None:
         self.nodes: dict[str, Node] = {}
@@ -79,8 +92,14 @@ class Graph:
             raise GraphError(f"node id {node.id!r} is already in the graph")
         if not node.outputs or len(set(node.outputs)) != len(node.outputs):
             raise GraphError(f"node {node.id!r}: outputs must be distinct names, got {node.outputs}")
-        if not isinstance(node.params, TaskParams):
-            raise GraphError(f"node {node.id!r}: params must be a TaskParams, got {type(node.params).__name__}")
+        wanted = _params_type(node)
+        if node.params is None:
+            node.params = wanted()
+        if not isinstance(node.params, wanted):
+            raise GraphError(
+                f"node {node.id!r}: {node.task.__name__} takes params of type {wanted.__name__}, "
+                f"got {type(node.params).__name__}"
+            )
         clash = set(node.inputs) & set(node.files) | set(node.inputs) & set(node.edits) | set(node.files) & set(node.edits)
         if clash:
             raise GraphError(f"node {node.id!r}: argument(s) {sorted(clash)} given twice")

@@ -43,6 +43,7 @@ class RunResult:
     wall_s: float = 0.0
     task_s: float = 0.0
     failed: dict[str, str] = field(default_factory=dict)
+    ran: list[str] = field(default_factory=list)
 
 
 class Progress(Protocol):
@@ -290,6 +291,8 @@ class Runner:
                         failure = NodeFailed(nid, err)
                     continue
                 res.task_s += float(out.get("wall_s", 0.0))
+                if out.get("ran"):
+                    res.ran.append(nid)
                 finish(nid, out["outputs"], False)
         finally:
             progress.stop()

@@ -70,20 +70,26 @@ def _diff_dict(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _short(v: Any) -> str:
-    text = repr(v)
-    return text if len(text) <= 120 else text[:117] + "..."
+def _short(v: Any, limit: int = 160) -> str:
+    text = v if isinstance(v, str) else repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def explain(seq: Sequence, store: Store, node_id: str, stage: str | None = None) -> list[str]:
     """Why `node_id` is not cached: which params, code, input, file, edit or library changed."""
     ctx, statuses = plan(seq, store, stage)
     by_id = {s.id: s for s in statuses}
+    index = store.read_index(seq.index_id).get("nodes", {})
+    if node_id not in by_id and node_id in index and ctx.blocked:
+        lines = [f"{node_id}: stale - its stage builds it only after these nodes run ({'; '.join(ctx.blocked.values())}):"]
+        for s in statuses:
+            if s.state != "cached" and s.stage in ctx.blocked:
+                lines += _explain(ctx, by_id, index, s.id, depth=1)
+        return lines
     if node_id not in by_id:
         near = [s.id for s in statuses if node_id in s.id][:10]
         hint = f"; did you mean one of {near}" if near else ""
         raise KeyError(f"no node {node_id!r} in the graph of {seq.name!r}{hint} (see `reclothe status {seq.name}`)")
-    index = store.read_index(seq.index_id).get("nodes", {})
     return _explain(ctx, by_id, index, node_id, depth=0)
 
 

@@ -49,6 +49,9 @@ def load_yaml(path: Path | str, model: type[M]) -> M:
 
 
 def dump_yaml(obj: BaseModel) -> str:
-    """YAML text of a model, omitting defaults, in field order."""
-    data = obj.model_dump(mode="json", exclude_defaults=True)
+    """YAML text of a model in field order, omitting unset optional (None) fields.
+
+    Defaults are written out: discriminators such as `kind` must survive a round trip.
+    """
+    data = obj.model_dump(mode="json", exclude_none=True)
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)

@@ -45,7 +45,8 @@ def normalise_array(arr: np.ndarray, name: str = "array") -> np.ndarray:
         )
     if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and np.little_endian is False):
         a = a.astype(a.dtype.newbyteorder("<"))
-    return np.ascontiguousarray(a)
+    # not np.ascontiguousarray: it turns 0-d arrays into 1-d ones
+    return a if a.flags.c_contiguous else a.copy(order="C")
 
 
 def array_digest(arr: np.ndarray) -> str:

@@ -1,0 +1,163 @@
+"""Recipe keys, invalidation, early cutoff, chains, failures: the engine's promises."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from flows.codec import decode, encode
+from flows.graph import Graph, GraphError, Node, Out, chain_order
+from flows.run import NodeFailed, Runner
+from schemas.edits import Edits, PoseKeyframe
+from schemas.params import NoParams
+from tests import toytasks as t
+from tests.conftest import ROOT, worker_env
+from tests.graphs import chain_graph, fan_graph, sign_only
+
+
+def value(store, res, node, output="out"):
+    return decode(store.read(res.digests[node][output]))
+
+
+def test_first_run_computes_everything_second_is_all_hits(store, runner):
+    g = fan_graph(3)
+    first = runner.run(g)
+    assert first.computed == len(g) and first.hits == 0
+    second = Runner(store, scheduler="sync").run(fan_graph(3))
+    assert second.hits == len(g) and second.computed == 0
+    assert second.keys == first.keys and second.digests == first.digests
+    np.testing.assert_array_equal(value(store, first, "toy/add/1"), t.source(t.SourceParams(frame=1)) + 1)
+
+
+def test_keys_are_stable_across_processes(store, runner):
+    res = runner.run(fan_graph(2))
+    script = (
+        "import json; from flows.run import Runner; from store import Store; from tests.graphs import fan_graph;"
+        f"r = Runner(Store({str(store.url)!r}), scheduler='sync');"
+        "g = fan_graph(2); print(json.dumps({n.id: r.key_of(n, {k: v for k, v in res.digests.items()}) for n in g}))"
+    )
+    digests = json.dumps(res.digests)
+    outs = []
+    for _ in range(2):
+        p = subprocess.run([sys.executable, "-c", f"import json; res = type('R', (), {{'digests': json.loads({digests!r})}}); " + script],
+                           cwd=ROOT, env=worker_env(), capture_output=True, text=True, check=True)
+        outs.append(json.loads(p.stdout))
+    assert outs[0] == outs[1] == res.keys
+
+
+def test_params_invalidate_the_node_and_what_reads_it(store, runner):
+    runner.run(fan_graph(2, k=1.0))
+    res = runner.run(fan_graph(2, k=10.0))
+    assert res.hits == 2  # the sources did not change
+    assert set(res.ran) == {"toy/add/0", "toy/add/1", "toy/sign/0", "toy/sign/1", "toy/total"}
+
+
+def test_input_content_invalidates_dependents(store, runner):
+    runner.run(fan_graph(2, value=1.0))
+    res = runner.run(fan_graph(2, value=3.0))
+    assert {"toy/source/0", "toy/add/0", "toy/total"} <= set(res.ran)
+
+
+def test_early_cutoff_identical_bytes_stop_invalidation(store, runner):
+    runner.run(sign_only(1.0))
+    res = runner.run(sign_only(5.0))
+    assert res.ran == ["toy/source/0", "toy/add/0", "toy/sign/0"]  # the sign is identical: total stays cached
+    assert res.hits == 1
+
+
+def test_edits_invalidate_only_the_nodes_that_read_them(store, runner):
+    e0 = Edits(pose_keyframes=[PoseKeyframe(frame=0, root_translation=(0, 0, 0)), PoseKeyframe(frame=5, root_translation=(1, 0, 0))])
+    first = runner.run(chain_graph(10, e0))
+    assert first.computed == 20
+    # change the keyframe at frame 5: frames 5..9 recompute, frames 0..4 do not
+    e1 = Edits(pose_keyframes=[PoseKeyframe(frame=0, root_translation=(0, 0, 0)), PoseKeyframe(frame=5, root_translation=(2, 0, 0))])
+    res = runner.run(chain_graph(10, e1))
+    assert sorted(res.ran) == sorted(f"toy/state/{f}" for f in range(5, 10))
+    # an edit no node reads (a mask keyframe) changes nothing
+    e2 = Edits.model_validate({**e1.model_dump(), "fit_keyframes": [{"frame": 3}]})
+    assert runner.run(chain_graph(10, e2)).ran == []
+
+
+def test_adding_a_keyframe_restarts_the_chain_there(store, runner):
+    e0 = Edits(pose_keyframes=[PoseKeyframe(frame=0, root_translation=(0, 0, 0))])
+    runner.run(chain_graph(8, e0))
+    e1 = e0.with_edit("pose_keyframes", PoseKeyframe(frame=4, root_translation=(0, 0, 0)))
+    res = runner.run(chain_graph(8, e1))
+    assert sorted(res.ran) == sorted(f"toy/state/{f}" for f in range(4, 8))
+    # the restarted chain is independent: frame 4 no longer depends on frame 3
+    assert "toy/state/3" not in {d.node for d in chain_graph(8, e1)["toy/state/4"].deps()}
+
+
+def test_chain_order():
+    assert chain_order([0, 1, 2, 3, 4, 5], [2, 4]) == [[2, 1, 0], [2, 3], [4, 5]]
+    assert chain_order([0, 1, 2], []) == [[0, 1, 2]]
+    assert chain_order([3, 4, 5], [0, 4]) == [[4, 3], [4, 5]]
+    assert chain_order([], [1]) == []
+
+
+def test_version_and_output_names_are_part_of_the_key(store, runner, monkeypatch):
+    g = fan_graph(1)
+    k1 = runner.key_of(g["toy/source/0"], {})
+    monkeypatch.setattr(t.source, "__reclothe_version__", 2)
+    assert runner.key_of(g["toy/source/0"], {}) != k1
+
+
+def test_multi_output_nodes(store, runner):
+    g = fan_graph(1)
+    g.add(Node("toy/pair", t.pair, "toy", inputs={"x": Out("toy/source/0")}, outputs=("lo", "hi")))
+    g.add(Node("toy/hi+1", t.add, "toy", inputs={"x": Out("toy/pair", "hi")}))
+    res = runner.run(g)
+    assert value(store, res, "toy/pair", "lo").item() == 0.0
+    assert value(store, res, "toy/hi+1").item() == 64.0
+
+
+def test_failure_names_the_node_and_keeps_completed_work(store, runner):
+    g = fan_graph(2)
+    g.add(Node("toy/fails", t.fails, "toy", inputs={"x": Out("toy/add/0")}))
+    with pytest.raises(NodeFailed, match="toy/fails.*expected nothing, got shape"):
+        runner.run(g)
+    res = Runner(store, scheduler="sync").run(fan_graph(2))
+    assert res.computed == 0  # everything else was committed before the failure was raised
+
+
+def test_graph_rejects_unknown_inputs_and_duplicates():
+    g = Graph()
+    g.add(Node("a", t.source, "toy", params=t.SourceParams()))
+    with pytest.raises(GraphError, match="already in the graph"):
+        g.add(Node("a", t.source, "toy", params=t.SourceParams()))
+    with pytest.raises(GraphError, match="not in the graph"):
+        g.add(Node("b", t.add, "toy", inputs={"x": Out("zzz")}))
+    with pytest.raises(GraphError, match="output 'nope'"):
+        g.add(Node("b", t.add, "toy", inputs={"x": Out("a", "nope")}))
+
+
+def test_codec_round_trips_task_values():
+    from tasks.camera import Camera
+
+    cam = Camera(K=np.eye(3)[None], R=np.eye(3)[None], t=np.zeros((1, 3)), width=4, height=3)
+    back = decode(encode(cam), Camera)
+    assert isinstance(back, Camera) and back.width == 4
+    np.testing.assert_array_equal(back.K, cam.K)
+    kf = PoseKeyframe(frame=3, preset="a_pose")
+    assert decode(encode(kf), PoseKeyframe) == kf
+    assert decode(encode({"a": np.ones(2), "n": 3})) ["n"] == 3
+    assert decode(encode([1, 2.5]), list[float]) == [1, 2.5]
+    with pytest.raises(TypeError, match="cannot store"):
+        encode({"x": object()})
+
+
+def test_local_processes_match_sync(tmp_path):
+    """The default embedded scheduler (local worker processes) stores the same bytes as sync."""
+    from store import Store
+
+    a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
+    with Runner(a, scheduler="sync") as r:
+        ra = r.run(fan_graph(3))
+    with Runner(b, scheduler="processes", workers=2) as r:
+        rb = r.run(fan_graph(3))
+    assert ra.digests == rb.digests and ra.keys == rb.keys
+    assert rb.computed == len(fan_graph(3))
