@@ -84,9 +84,37 @@ def _resolve(module: str, path: str, target: str, names: tuple[str, ...], level:
     return out
 
 
+_closures: dict[str, tuple[tuple[tuple[str, int, int], ...], dict[str, str]]] = {}
+
+
+def _stats(paths: list[str]) -> tuple[tuple[str, int, int], ...]:
+    out = []
+    for p in paths:
+        try:
+            st = os.stat(p)
+            out.append((p, st.st_mtime_ns, st.st_size))
+        except OSError:
+            out.append((p, -1, -1))
+    return tuple(out)
+
+
 def module_closure(module: str) -> dict[str, str]:
-    """`{module: normalised-source hash}` for `module` and its first-party import closure."""
+    """`{module: normalised-source hash}` for `module` and its first-party import closure.
+
+    Cached per process; the cache is checked against the files' sizes and times on every
+    call, so an edited file is seen at once (a long-lived worker included).
+    """
+    cached = _closures.get(module)
+    if cached is not None and _stats([p for p, _, _ in cached[0]]) == cached[0]:
+        return dict(cached[1])
+    closure, paths = _walk(module)
+    _closures[module] = (_stats(paths), closure)
+    return dict(closure)
+
+
+def _walk(module: str) -> tuple[dict[str, str], list[str]]:
     seen: dict[str, str] = {}
+    paths: list[str] = []
     todo = [module]
     while todo:
         mod = todo.pop()
@@ -100,6 +128,7 @@ def module_closure(module: str) -> dict[str, str]:
         st = os.stat(path)
         digest, imports = _file_info(path, st.st_mtime_ns, st.st_size)
         seen[mod] = digest
+        paths.append(path)
         for target, names, level in imports:
             for cand in _resolve(mod, path, target, names, level):
                 if cand not in seen:
@@ -108,7 +137,13 @@ def module_closure(module: str) -> dict[str, str]:
         parent = mod.rpartition(".")[0]
         if parent and parent not in seen:
             todo.append(parent)
-    return dict(sorted(seen.items()))
+    return dict(sorted(seen.items())), paths
+
+
+def clear_caches() -> None:
+    """Forget every cached hash (tests that rewrite modules within one clock tick use this)."""
+    _closures.clear()
+    _file_info.cache_clear()
 
 
 def qualified_name(fn: Callable[..., object]) -> str:

@@ -42,6 +42,8 @@ class RunResult:
     total: int = 0
     wall_s: float = 0.0
     task_s: float = 0.0
+    exec_s: float = 0.0
+    store_reads: int = 0
     failed: dict[str, str] = field(default_factory=dict)
     ran: list[str] = field(default_factory=list)
 
@@ -75,7 +77,7 @@ class SyncExecutor:
         self.store_url = store_url
         self.queue: deque[tuple[str, dict[str, Any]]] = deque()
 
-    def submit(self, node_id: str, payload: dict[str, Any], priority: int) -> None:
+    def submit(self, node_id: str, payload: dict[str, Any], priority: int, near: str | None = None) -> None:
         self.queue.append((node_id, payload))
 
     def pending(self) -> int:
@@ -92,10 +94,26 @@ class SyncExecutor:
         pass
 
 
+def _execute_here(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
+    """`execute` on a dask worker, reporting which worker holds the outputs in memory."""
+    from distributed import get_worker
+
+    out = execute(store_url, payload)
+    out["worker"] = get_worker().address
+    return out
+
+
+def _warm_up() -> bool:
+    import flows.worker  # noqa: F401  (zarr, numpy, pydantic and the codec come with it)
+
+    return True
+
+
 class DaskExecutor:
     """Submits nodes as dask.distributed futures to a local or remote cluster."""
 
     def __init__(self, store_url: str, scheduler: str, workers: int | None) -> None:
+        import dask
         from distributed import Client, LocalCluster, as_completed
 
         self.store_url = store_url
@@ -103,18 +121,23 @@ class DaskExecutor:
         if not os.environ.get("RECLOTHE_LOG"):
             logging.getLogger("distributed").setLevel(logging.WARNING)
         if scheduler == "processes":
-            n = workers or max(1, min(os.cpu_count() or 1, 8))
-            self._cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                dashboard_address="127.0.0.1:0",
-                silence_logs=logging.ERROR,
-            )
+            # Ready nodes go to workers at once instead of queueing on the scheduler: nodes
+            # are small and many, and a worker should not sit idle for a round trip.
+            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
+                self._cluster = LocalCluster(
+                    n_workers=workers or max(1, min(os.cpu_count() or 1, 8)),
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address="127.0.0.1:0",
+                    silence_logs=logging.ERROR,
+                )
             self.client = Client(self._cluster)
         else:
             self.client = Client(scheduler, timeout="20s")
+        # Import the engine on every worker now, so worker start-up is paid (and measured)
+        # here rather than inside the first nodes.
+        self.client.run(_warm_up)
         try:
             self.dashboard = self.client.dashboard_link
         except Exception:
@@ -123,9 +146,12 @@ class DaskExecutor:
         self._ids: dict[str, str] = {}
         self._n = 0
 
-    def submit(self, node_id: str, payload: dict[str, Any], priority: int) -> None:
+    def submit(self, node_id: str, payload: dict[str, Any], priority: int, near: str | None = None) -> None:
         key = f"{node_id}-{payload['key'][:16]}"
-        fut = self.client.submit(execute, self.store_url, payload, key=key, pure=False, priority=priority)
+        # `near`: the worker that produced this node's first input keeps it in memory, so
+        # prefer it (loosely: any worker may take the node when that one is busy).
+        where = {"workers": [near], "allow_other_workers": True} if near else {}
+        fut = self.client.submit(_execute_here, self.store_url, payload, key=key, pure=False, priority=priority, **where)
         self._ids[fut.key] = node_id
         self._ac.add(fut)
         self._n += 1
@@ -182,6 +208,21 @@ def payload_for(node: Node, recipe: Recipe, key: str, digests: dict[str, dict[st
         "outputs": list(node.outputs),
         "lineage": lineage(node, digests, keys),
     }
+
+
+def critical_path_priority(graph: Graph, order: list[str]) -> dict[str, int]:
+    """Longest chain of nodes from each node to the end of the graph (critical path first).
+
+    Nodes with the most work still behind them run first, so parallel chains finish
+    together instead of one long chain running alone at the end.
+    """
+    wanted = set(order)
+    height = {nid: 1 for nid in order}
+    for nid in reversed(order):
+        for dep in graph[nid].deps():
+            if dep.node in wanted:
+                height[dep.node] = max(height[dep.node], height[nid] + 1)
+    return height
 
 
 class Runner:
@@ -241,7 +282,7 @@ class Runner:
         todo = [nid for nid in order if nid not in res.digests]
         res.total += len(todo)
         progress.start(len(todo))
-        position = {nid: i for i, nid in enumerate(order)}
+        priority = critical_path_priority(graph, order)
         waiting: dict[str, int] = {}
         dependents: dict[str, list[str]] = {}
         for nid in todo:
@@ -252,6 +293,7 @@ class Runner:
         ready = deque(nid for nid in todo if waiting[nid] == 0)
         failure: NodeFailed | None = None
         in_flight = 0
+        where: dict[str, str] = {}
 
         def finish(nid: str, outputs: dict[str, str], hit: bool) -> None:
             res.digests[nid] = outputs
@@ -277,7 +319,8 @@ class Runner:
                         finish(nid, ref.outputs, True)
                         continue
                     payload = payload_for(node, self.recipes[nid], key, res.digests, res.keys)
-                    self.executor().submit(nid, payload, priority=-position[nid])
+                    near = next((where[d.node] for d in node.deps() if d.node in where), None)
+                    self.executor().submit(nid, payload, priority=priority[nid], near=near)
                     in_flight += 1
                 if failure is not None:
                     ready.clear()
@@ -291,8 +334,12 @@ class Runner:
                         failure = NodeFailed(nid, err)
                     continue
                 res.task_s += float(out.get("wall_s", 0.0))
+                res.exec_s += float(out.get("exec_s", 0.0))
+                res.store_reads += int(out.get("store_reads", 0))
                 if out.get("ran"):
                     res.ran.append(nid)
+                if out.get("worker"):
+                    where[nid] = out["worker"]
                 finish(nid, out["outputs"], False)
         finally:
             progress.stop()

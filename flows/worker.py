@@ -47,6 +47,7 @@ class _ArtifactCache:
         self.limit = limit
         self.items: OrderedDict[str, Artifact] = OrderedDict()
         self.size = 0
+        self.misses = 0
 
     def get(self, store: Store, digest: str) -> Artifact:
         art = self.items.get(digest)
@@ -54,6 +55,7 @@ class _ArtifactCache:
             self.items.move_to_end(digest)
             return art
         art = store.read(digest)
+        self.misses += 1
         self.put(art)
         return art
 
@@ -93,6 +95,7 @@ def _element(tp: Any) -> Any:
 
 def execute(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
     """Run one node and commit its outputs; returns `{"outputs": {name: digest}, "wall_s", "ran"}`."""
+    t_exec = time.perf_counter()
     store = open_store(store_url)
     key = payload["key"]
     ref = store.lookup(key)
@@ -107,6 +110,7 @@ def execute(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
         )
     hints = typing.get_type_hints(fn)
     kwargs: dict[str, Any] = {}
+    misses = _artifacts.misses
     for name, digest in recipe.inputs.items():
         tp = _hint(hints, name)
         if isinstance(digest, list):
@@ -155,4 +159,5 @@ def execute(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
     store.put(manifest, arts)
     for a in arts.values():
         _artifacts.put(a)
-    return {"outputs": {n: a.digest for n, a in arts.items()}, "wall_s": wall, "ran": True}
+    return {"outputs": {n: a.digest for n, a in arts.items()}, "wall_s": wall, "ran": True,
+            "exec_s": time.perf_counter() - t_exec, "store_reads": _artifacts.misses - misses}

@@ -26,13 +26,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import logging
+
 import numpy as np
 import zarr
+import zarr.api.asynchronous
+from zarr.core.sync import sync as zarr_sync
 
 from schemas.errors import StoreError
 from schemas.manifest import Manifest
 from store.artifact import Artifact
 from store.hashing import check_hex
+
+log = logging.getLogger(__name__)
 
 FORMAT = 1
 #: Arrays above this size are chunked along their first axis.
@@ -118,10 +124,10 @@ class Store:
         if self._local:
             os.makedirs(os.path.dirname(path), exist_ok=True)
             os.makedirs(os.path.dirname(tmp), exist_ok=True)
+            # No fsync: the rename is atomic against a killed process; after a power cut an
+            # unreadable ref reads as missing (see lookup) and its node simply recomputes.
             with open(tmp, "wb") as f:
                 f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
             os.replace(tmp, path)
         else:
             self._fs.pipe_file(tmp, data)
@@ -190,8 +196,15 @@ class Store:
         raw = self._read_bytes(self._ref_path(key))
         if raw is None:
             return None
-        doc = json.loads(raw)
-        return Ref(key=key, outputs=dict(doc["outputs"]))
+        try:
+            doc = json.loads(raw)
+            outputs = dict(doc["outputs"])
+        except (ValueError, KeyError, TypeError):
+            log.warning("ignoring the unreadable ref %s (it will be recomputed)", key)
+            return None
+        if not all(self.has_content(d) for d in outputs.values()):
+            return None
+        return Ref(key=key, outputs=outputs)
 
     def manifest(self, key: str) -> Manifest | None:
         raw = self._read_bytes(self._ref_path(key))
@@ -227,13 +240,22 @@ class Store:
         if self.has_content(digest):
             return digest
         tmp = self._p("tmp", f"{digest}.{uuid.uuid4().hex}")
-        group = zarr.create_group(
-            store=self._zarr_store(tmp, read_only=False),
-            zarr_format=3,
-            attributes={"reclothe": {"format": FORMAT, "digest": digest, "attrs": art.attrs}},
-        )
-        for name, arr in art.arrays.items():
-            group.create_array(name, data=arr, chunks=_chunks(arr), fill_value=None)
+        # Encode small groups in memory (half the cost of writing through a LocalStore), then
+        # lay their files out under tmp/; large ones stream to tmp/ so memory does not double.
+        # Either way the finished folder is renamed into place.
+        in_memory = art.nbytes <= CHUNK_BYTES
+        files: dict[str, Any] = {}
+        zstore = zarr.storage.MemoryStore(files) if in_memory else self._zarr_store(tmp, read_only=False)
+        attrs = {"reclothe": {"format": FORMAT, "digest": digest, "attrs": art.attrs}}
+        zarr_sync(_write_group(zstore, attrs, art.arrays))
+        if in_memory and self._local:
+            for rel, buf in files.items():
+                p = os.path.join(tmp, rel)
+                os.makedirs(os.path.dirname(p), exist_ok=True)
+                with open(p, "wb") as f:
+                    f.write(buf.to_bytes())
+        elif in_memory:
+            self._fs.pipe({f"{tmp}/{rel}": buf.to_bytes() for rel, buf in files.items()})
         if self._local:
             os.makedirs(os.path.dirname(final), exist_ok=True)
             try:
@@ -253,10 +275,8 @@ class Store:
     def read(self, digest: str) -> Artifact:
         if not self.has_content(digest):
             raise StoreError(f"content {digest} is not in the store {self.url} (was it garbage-collected?)")
-        group = zarr.open_group(store=self._zarr_store(self._cas_path(digest), read_only=True), mode="r")
-        meta = dict(group.attrs).get("reclothe", {})
-        arrays = {name: np.asarray(arr[...]) for name, arr in group.arrays()}
-        return Artifact(arrays=arrays, attrs=meta.get("attrs", {}))
+        attrs, arrays = zarr_sync(_read_group(self._zarr_store(self._cas_path(digest), read_only=True)))
+        return Artifact(arrays=arrays, attrs=attrs.get("reclothe", {}).get("attrs", {}))
 
     def iter_contents(self) -> Iterator[str]:
         for shard in self._listdir(self._p("cas")):
@@ -351,6 +371,22 @@ class Store:
                 rep.bytes_freed += remove(path)
                 rep.tmp_removed += 1
         return rep
+
+
+async def _write_group(zstore: Any, attrs: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    # One trip to zarr's event loop per artifact: its synchronous API costs about 1 ms a call.
+    group = await zarr.api.asynchronous.group(store=zstore, zarr_format=3, attributes=attrs, overwrite=True)
+    for name, arr in arrays.items():
+        z = await group.create_array(name, shape=arr.shape, dtype=arr.dtype, chunks=_chunks(arr), fill_value=None)
+        await z.setitem(Ellipsis, arr)
+
+
+async def _read_group(zstore: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    group = await zarr.api.asynchronous.open_group(store=zstore, mode="r")
+    arrays = {}
+    async for name, arr in group.arrays():
+        arrays[name] = np.asarray(await arr.getitem(Ellipsis))
+    return dict(group.attrs), arrays
 
 
 def _async(fs: Any) -> Any:

@@ -24,7 +24,7 @@ def toypkg(tmp_path, monkeypatch):
 
     def write(module: str, source: str) -> None:
         (pkg / f"{module}.py").write_text(textwrap.dedent(source))
-        codehash._file_info.cache_clear()
+        codehash.clear_caches()
         for m in [m for m in sys.modules if m.startswith(name)]:
             del sys.modules[m]
         importlib.invalidate_caches()

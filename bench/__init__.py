@@ -1,0 +1,1 @@
+"""Speed benchmarks: `make bench` -> bench/results.json."""

@@ -1,0 +1,128 @@
+"""Benchmarks. `python -m bench.run [--quick]` updates bench/results.json (other keys kept).
+
+engine.*: a graph of FRAMES x 15 trivial per-frame tasks (a chain of 15 per frame).
+- engine.graph_build_s: building the 4,500-node graph.
+- engine.keys_first_run_s: a first (uncached) run with instant tasks, in this process: the
+  engine's whole per-node cost (keys, store writes), sequential.
+- engine.cached_rerun_s: a fresh runner (code hashes recomputed) building the graph,
+  computing every key and finding every one in the store.
+- engine.lookup_ms_median: one store lookup.
+- engine.overhead_worker_frac: of that, the time workers spend around the tasks
+  (reading inputs, writing outputs); the rest is scheduling.
+- engine.overhead_frac: (wall - ideal) / ideal for OVERHEAD_FRAMES x 15 tasks of 50 ms on
+  2 local worker processes, ideal = sum of the tasks' own times / 2; worker start-up is
+  reported apart as engine.cluster_start_s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from bench.tasks import TickParams, tick, tick_source
+from flows import codehash
+from flows.graph import Graph, Node, Out
+from flows.run import Runner
+from store import Store
+
+STAGES = 15
+RESULTS = Path(__file__).with_name("results.json")
+
+
+def engine_graph(frames: int, ms: float = 0.0) -> Graph:
+    g = Graph()
+    for f in range(frames):
+        g.add(Node(f"bench/s00/{f:04d}", tick_source, "bench", params=TickParams(frame=f, ms=ms), frame=f, label="s00"))
+        for s in range(1, STAGES):
+            g.add(Node(f"bench/s{s:02d}/{f:04d}", tick, "bench", params=TickParams(frame=f, stage=s, ms=ms),
+                       inputs={"x": Out(f"bench/s{s - 1:02d}/{f:04d}")}, frame=f, label=f"s{s:02d}"))
+    return g
+
+
+def bench_engine(frames: int, overhead_frames: int, workers: int) -> dict[str, float]:
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(Path(tmp) / "store")
+        store.check_writable()
+        t0 = time.perf_counter()
+        g = engine_graph(frames)
+        out["engine.graph_build_s"] = round(time.perf_counter() - t0, 4)
+        out["engine.nodes"] = len(g)
+
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="sync") as r:
+            res = r.run(g)
+        out["engine.keys_first_run_s"] = round(time.perf_counter() - t0, 3)
+        out["engine.per_node_ms_uncached"] = round(1e3 * out["engine.keys_first_run_s"] / len(g), 3)
+        assert res.computed == len(g)
+
+        codehash.clear_caches()
+        t0 = time.perf_counter()
+        g2 = engine_graph(frames)
+        with Runner(store, scheduler="processes") as r:
+            res2 = r.run(g2)
+        out["engine.cached_rerun_s"] = round(time.perf_counter() - t0, 3)
+        assert res2.hits == len(g2), "the re-run was not fully cached"
+
+        keys = list(res2.keys.values())
+        samples = []
+        for k in keys[:: max(1, len(keys) // 500)]:
+            t = time.perf_counter()
+            store.lookup(k)
+            samples.append(1e3 * (time.perf_counter() - t))
+        out["engine.lookup_ms_median"] = round(statistics.median(samples), 4)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(Path(tmp) / "store")
+        store.check_writable()
+        g = engine_graph(overhead_frames, ms=50.0)
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="processes", workers=workers) as r:
+            r.executor()
+            out["engine.cluster_start_s"] = round(time.perf_counter() - t0, 3)
+            t1 = time.perf_counter()
+            res = r.run(g)
+            wall = time.perf_counter() - t1
+        ideal = res.task_s / workers
+        out["engine.overhead_nodes"] = len(g)
+        out["engine.overhead_wall_s"] = round(wall, 3)
+        out["engine.overhead_task_s"] = round(res.task_s, 3)
+        out["engine.overhead_frac"] = round((wall - ideal) / ideal, 4)
+        # the part spent inside workers around the tasks (loading inputs, storing outputs)
+        out["engine.overhead_store_reads_per_node"] = round(res.store_reads / len(g), 3)
+        out["engine.overhead_worker_frac"] = round((res.exec_s - res.task_s) / res.task_s, 4)
+    return out
+
+
+def machine() -> dict[str, object]:
+    return {
+        "machine.cpus": os.cpu_count() or 0,
+        "machine.platform": platform.platform(),
+        "machine.python": platform.python_version(),
+        "machine.processor": platform.processor() or platform.machine(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--output", type=Path, default=RESULTS)
+    a = ap.parse_args()
+    frames, overhead_frames = (30, 4) if a.quick else (300, 40)
+    results = json.loads(a.output.read_text()) if a.output.exists() else {}
+    results.update(bench_engine(frames, overhead_frames, a.workers))
+    results.update(machine())
+    results["date"] = time.strftime("%Y-%m-%d")
+    a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
+    print(json.dumps({k: v for k, v in results.items() if k.startswith("engine.")}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
