@@ -1,0 +1,1 @@
+"""Rendering with Embree: visibility, G-buffers, Lambertian shading with shadows, AO, AA."""
