@@ -22,6 +22,17 @@ def to_uint8(srgb: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(srgb) * 255.0), 0, 255).astype(np.uint8)
 
 
+_LUT_SIZE = 1 << 16
+#: 8-bit sRGB of linear values i / (_LUT_SIZE - 1): finer than half an 8-bit step everywhere.
+_SRGB8_LUT = to_uint8(linear_to_srgb(np.linspace(0.0, 1.0, _LUT_SIZE, dtype=np.float64)))
+
+
+def linear_to_srgb8(linear: np.ndarray) -> np.ndarray:
+    """`(..., 3)` linear float -> uint8 sRGB through a 65,536-entry table (fast on big images)."""
+    i = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0) * np.float32(_LUT_SIZE - 1)
+    return _SRGB8_LUT[np.rint(i).astype(np.int32)]
+
+
 def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
     """`(..., 3)` RGB in [0, 1] -> HSV with H in [0, 1) (fraction of a turn), S, V in [0, 1]."""
     c = np.asarray(rgb, dtype=np.float32)

@@ -12,13 +12,14 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
 from schemas.errors import InputError
 from schemas.params import TaskParams
-from tasks.render.color import linear_to_srgb, to_uint8
+from tasks.render.color import linear_to_srgb8
 
 EPS = 1e-4  # shadow-ray offset along the normal [m]
 
@@ -94,6 +95,14 @@ class RenderParams(TaskParams):
     ambient: tuple[float, float, float] = (0.0, 0.0, 0.0)
     exposure: float = Field(default=1.0, gt=0)
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shading: Literal["pixel", "sample"] = Field(
+        default="pixel",
+        description=(
+            "pixel: shade once at the pixel centre and reuse it for every sample that sees the "
+            "same object, shading only the others (multisample AA: edges stay smooth, 4x cheaper); "
+            "sample: shade every sample (supersampling, also smooths shadow edges)"
+        ),
+    )
     seed: int = 0
 
 
@@ -124,7 +133,7 @@ def _threads() -> int:
 class Scene:
     """An Embree scene over `meshes` (geometry id = position in the list)."""
 
-    def __init__(self, meshes: list[Mesh]) -> None:
+    def __init__(self, meshes: list[Mesh], threads: int | None = None) -> None:
         from embreex import mesh_construction, rtcore_scene
 
         if not meshes:
@@ -133,7 +142,8 @@ class Scene:
         self._scene = rtcore_scene.EmbreeScene()
         for m in meshes:
             mesh_construction.TriangleMesh(self._scene, m.vertices, m.faces)
-        self._pool = ThreadPoolExecutor(_threads()) if _threads() > 1 else None
+        n = _threads() if threads is None else threads
+        self._pool = ThreadPoolExecutor(n) if n > 1 else None
 
     def _split(self, fn, n: int, *arrays):  # run `fn` over ray chunks in threads (Embree drops the GIL)
         if self._pool is None or n < 65536:
@@ -177,10 +187,11 @@ def camera_rays(view: View, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     Kinv = np.linalg.inv(np.asarray(view.K, np.float64))
     R = np.asarray(view.R, np.float64)
-    cam = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ Kinv.T
-    dirs = cam @ R  # R^T applied to row vectors
-    origin = -R.T @ np.asarray(view.t, np.float64)
-    return np.broadcast_to(origin.astype(np.float32), dirs.shape), dirs.astype(np.float32)
+    M = (R.T @ Kinv).astype(np.float32)  # pixel (x, y, 1) -> world direction
+    xy = np.asarray(xy, np.float32)
+    dirs = xy[:, :1] * M[:, 0] + xy[:, 1:2] * M[:, 1] + M[:, 2]
+    origin = (-R.T @ np.asarray(view.t, np.float64)).astype(np.float32)
+    return np.broadcast_to(origin, dirs.shape), np.ascontiguousarray(dirs, dtype=np.float32)
 
 
 def _interp(attr: np.ndarray, faces: np.ndarray, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -234,11 +245,14 @@ def surface(scene: Scene, hits: dict[str, np.ndarray], origins: np.ndarray, dirs
 
 
 def shade(scene: Scene, hits: dict[str, np.ndarray], origins: np.ndarray, dirs: np.ndarray,
-          lights: list[PointLight], params: RenderParams) -> np.ndarray:
-    """Linear radiance (N, 3) of each ray's hit; `params.background` where it missed."""
+          lights: list[PointLight], params: RenderParams, normals: np.ndarray | None = None) -> np.ndarray:
+    """Linear radiance (N, 3) of each ray's hit; `params.background` where it missed.
+    If `normals` (N, 3) is given, the facing unit normals of the hits are written into it."""
     out = np.empty((len(dirs), 3), np.float32)
     out[:] = np.asarray(params.background, np.float32)
     idx, p, nrm, alb, ao = surface(scene, hits, origins, dirs)
+    if normals is not None:
+        normals[idx] = nrm
     if idx.size == 0:
         return out
     radiance = alb * (np.asarray(params.ambient, np.float32) * ao[:, None])
@@ -258,6 +272,56 @@ def shade(scene: Scene, hits: dict[str, np.ndarray], origins: np.ndarray, dirs: 
     return out
 
 
+#: Rows per tile: tiles are rendered in parallel threads and seeded by their index, so an
+#: image comes out the same whatever the number of threads.
+TILE_ROWS = 32
+
+
+def _render_band(scene: Scene, view: View, y0: int, y1: int, lights: list[PointLight], params: RenderParams,
+                 s: int) -> dict[str, np.ndarray]:
+    W = int(view.width)
+    n = (y1 - y0) * W
+    ys, xs = np.mgrid[y0:y1, 0:W]
+    xs = xs.ravel().astype(np.float32)
+    ys = ys.ravel().astype(np.float32)
+    # G-buffer: one ray through each pixel centre
+    oc, dc = camera_rays(view, np.stack([xs + 0.5, ys + 0.5], axis=1))
+    g = scene.intersect(oc, dc)
+    normal = np.zeros((n, 3), np.float32)
+    centre = shade(scene, g, oc, dc, lights if params.shading == "pixel" else [], params, normals=normal)
+    # stratified samples
+    rng = np.random.default_rng([params.seed, y0])
+    acc = np.zeros((n, 3), np.float32)
+    cov = np.zeros(len(scene.meshes) * n, np.float32)
+    for k in range(s * s):
+        sx, sy = k % s, k // s
+        jit = rng.random((n, 2), dtype=np.float32) if params.jitter else np.full((n, 2), 0.5, np.float32)
+        xy = np.stack([xs + (sx + jit[:, 0]) / s, ys + (sy + jit[:, 1]) / s], axis=1)
+        o, d = camera_rays(view, xy)
+        hits = scene.intersect(o, d)
+        if params.shading == "sample":
+            acc += shade(scene, hits, o, d, lights, params)
+        else:
+            same = hits["geom"] == g["geom"]
+            acc += np.where(same[:, None], centre, 0.0)
+            other = np.nonzero(~same)[0]
+            if other.size:
+                sub = {key: val[other] for key, val in hits.items()}
+                acc[other] += shade(scene, sub, o[other], d[other], lights, params)
+        hit = np.nonzero(hits["prim"] >= 0)[0]
+        cov += np.bincount(hits["geom"][hit].astype(np.int64) * n + hit, minlength=len(scene.meshes) * n)
+    miss = g["prim"] < 0
+    return {
+        "linear": acc / (s * s),
+        "coverage": (cov / (s * s)).reshape(len(scene.meshes), n),
+        "depth": np.where(miss, np.inf, g["t"]).astype(np.float32),
+        "object": np.where(miss, -1, g["geom"]).astype(np.int16),
+        "prim": np.where(miss, -1, g["prim"]).astype(np.int32),
+        "bary": np.where(miss[:, None], 0.0, np.stack([g["u"], g["v"]], axis=1)).astype(np.float32),
+        "normal": normal,
+    }
+
+
 def render(meshes: list[Mesh], lights: list[PointLight], view: View, params: RenderParams) -> RenderResult:
     """Render `meshes` lit by `lights` through `view` (see the module docstring for units)."""
     s = int(round(np.sqrt(params.spp)))
@@ -266,50 +330,26 @@ def render(meshes: list[Mesh], lights: list[PointLight], view: View, params: Ren
     W, H = int(view.width), int(view.height)
     if W < 1 or H < 1:
         raise InputError(f"view size must be positive, got {W}x{H}")
-    scene = Scene(meshes)
+    scene = Scene(meshes, threads=1)  # tiles, not rays, are spread over threads here
+    bands = [(y, min(H, y + TILE_ROWS)) for y in range(0, H, TILE_ROWS)]
     try:
-        # G-buffer: one ray through each pixel centre
-        ys, xs = np.mgrid[0:H, 0:W]
-        centre = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
-        oc, dc = camera_rays(view, centre)
-        g = scene.intersect(oc, dc)
-        miss = g["prim"] < 0
-        depth = np.where(miss, np.inf, g["t"]).astype(np.float32).reshape(H, W)
-        obj = np.where(miss, -1, g["geom"]).astype(np.int16).reshape(H, W)
-        prim = np.where(miss, -1, g["prim"]).astype(np.int32).reshape(H, W)
-        bary = np.stack([g["u"], g["v"]], axis=1).astype(np.float32).reshape(H, W, 2)
-        bary[miss.reshape(H, W)] = 0.0
-
-        # stratified samples
-        rng = np.random.default_rng(params.seed)
-        acc = np.zeros((H * W, 3), np.float32)
-        cov = np.zeros((len(meshes), H * W), np.float32)
-        for k in range(s * s):
-            sx, sy = k % s, k // s
-            jit = rng.random((H * W, 2), dtype=np.float32) if params.jitter else np.full((H * W, 2), 0.5, np.float32)
-            xy = np.stack([xs.ravel() + (sx + jit[:, 0]) / s, ys.ravel() + (sy + jit[:, 1]) / s], axis=1)
-            o, d = camera_rays(view, xy)
-            hits = scene.intersect(o, d)
-            acc += shade(scene, hits, o, d, lights, params)
-            hit = hits["prim"] >= 0
-            np.add.at(cov, (hits["geom"][hit], np.nonzero(hit)[0]), 1.0)
-        linear = (acc / (s * s)).reshape(H, W, 3)
-        coverage = (cov / (s * s)).reshape(len(meshes), H, W)
-        gi, _, gn, _, _ = surface(scene, g, oc, dc)
-        normal = np.zeros((H * W, 3), np.float32)
-        normal[gi] = gn
+        with ThreadPoolExecutor(_threads()) as pool:
+            parts = list(pool.map(lambda b: _render_band(scene, view, b[0], b[1], lights, params, s), bands))
     finally:
         scene.close()
+    cat = {k: np.concatenate([p[k] for p in parts], axis=1 if k == "coverage" else 0) for k in parts[0]}
+    linear = cat["linear"].reshape(H, W, 3)
+    coverage = cat["coverage"].reshape(len(meshes), H, W)
     return RenderResult(
-        rgb=to_uint8(linear_to_srgb(linear)),
+        rgb=linear_to_srgb8(linear),
         linear=linear.astype(np.float32),
         alpha=np.clip(coverage.sum(axis=0), 0.0, 1.0).astype(np.float32),
         coverage=coverage.astype(np.float32),
-        depth=depth,
-        object=obj,
-        prim=prim,
-        bary=bary,
-        normal=normal.reshape(H, W, 3),
+        depth=cat["depth"].reshape(H, W),
+        object=cat["object"].reshape(H, W),
+        prim=cat["prim"].reshape(H, W),
+        bary=cat["bary"].reshape(H, W, 2),
+        normal=cat["normal"].reshape(H, W, 3),
     )
 
 
