@@ -11,6 +11,7 @@ from flows.registry import Stage, upto
 from flows.run import Runner
 from flows.sequences import Sequence
 from flows.stages import Context
+from schemas.errors import ReclotheError
 from store import Store
 
 
@@ -93,6 +94,11 @@ def evaluate(seq: Sequence, store: Store, runner: Runner, *, stage: str | None, 
     for s in stages:
         if s.metrics is None or (stage is not None and s.name != stage):
             continue
-        for k, v in s.metrics(ctx).items():
+        got = s.metrics(ctx)
+        if got is None:
+            if stage is not None:
+                raise ReclotheError(f"stage {stage!r} does not apply to sequence {seq.name!r} (is it synthetic?)")
+            continue
+        for k, v in got.items():
             metrics[k if stage else f"{s.name}.{k}"] = v
     return metrics

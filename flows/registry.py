@@ -6,8 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context
-from flows.stages import ingest
+from flows.stages import Context, ingest, synth
 
 
 @dataclass(frozen=True)
@@ -16,11 +15,19 @@ class Stage:
     description: str
     build: Callable[[Context], bool]
     export: Callable[[Context, Path], list[Path]] | None = None
-    metrics: Callable[[Context], dict[str, float]] | None = None
+    #: None from `metrics` means the stage does not apply to this sequence
+    metrics: Callable[[Context], dict[str, float] | None] | None = None
+
+
+def _built_by_ingest(ctx: Context) -> bool:
+    return True  # synthetic sequences are rendered where ingest needs their frames
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("ingest", "decode frames; camera; contact sheet", ingest.build, ingest.export, ingest.metrics),
+    Stage("ingest", "decode frames (or render a synthetic sequence); camera; source.mp4; contact sheet",
+          ingest.build, ingest.export, ingest.metrics),
+    Stage("synth", "ground truth of synthetic sequences: masks, depth, poses, albedo, lights; truth sheet",
+          _built_by_ingest, synth.export, synth.metrics),
 )
 
 

@@ -7,6 +7,7 @@ differently refuses to run rather than store results under the wrong key).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import platform
 import socket
@@ -134,6 +135,8 @@ def execute(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
     names = payload["outputs"]
     if len(names) == 1:
         values = {names[0]: value}
+    elif dataclasses.is_dataclass(value) and set(names) <= {f.name for f in dataclasses.fields(value)}:
+        values = {n: getattr(value, n) for n in names}
     elif isinstance(value, dict) and set(value) == set(names):
         values = value
     elif isinstance(value, (list, tuple)) and len(value) == len(names):

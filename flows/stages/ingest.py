@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
-import cv2
 import numpy as np
 
 from flows.graph import FileInput, Node, Out
-from flows.stages import Context
+from flows.media import write_mp4, write_png
+from flows.stages import Context, synth
 from schemas.errors import InputError, ReclotheError
 from schemas.sequence import ImageFolderSource, SyntheticSource, VideoSource
 from store.hashing import file_digest
@@ -29,8 +28,6 @@ from tasks.ingest.video import (
 STAGE = "ingest"
 #: Frames decoded by one node: long enough to amortise a seek, short enough to spread.
 CHUNK = 24
-#: Synthetic recipes: name -> builder(ctx, source) filling ctx.outputs["ingest"] the same way.
-SYNTHETIC: dict[str, Any] = {}
 
 
 def _file(path: Path, what: str) -> FileInput:
@@ -55,15 +52,12 @@ def build(ctx: Context) -> bool:
     spec = ctx.seq.spec
     src = spec.source
     frames: dict[int, Out] = {}
+    camera_ref: Out | None = None
     if isinstance(src, SyntheticSource):
-        builder = SYNTHETIC.get(src.recipe)
-        if builder is None:
-            raise ReclotheError(
-                f"sequence {spec.name!r}: no synthetic recipe named {src.recipe!r} in this version "
-                f"(available: {sorted(SYNTHETIC) or 'none'})"
-            )
-        return bool(builder(ctx, src))
-    if isinstance(src, VideoSource):
+        made = synth.build(ctx, src)
+        frames, indices, camera_ref = made["frames"], made["indices"], made["camera"]
+        width, height, fps = made["width"], made["height"], made["fps"]
+    elif isinstance(src, VideoSource):
         video = _file(ctx.seq.source_path(), "video")
         probe = ctx.add(Node("ingest/probe", probe_video, STAGE, files={"video": video}))
         info = ctx.value(probe.id)
@@ -104,10 +98,11 @@ def build(ctx: Context) -> bool:
     else:  # pragma: no cover - the schema's union is closed
         raise ReclotheError(f"unsupported source {src!r}")
 
-    camera = ctx.add(Node(
-        "ingest/camera", make_camera, STAGE,
-        params=CameraParams(width=width, height=height, frames=len(indices), intrinsics=spec.intrinsics),
-    ))
+    if camera_ref is None:
+        camera_ref = Out(ctx.add(Node(
+            "ingest/camera", make_camera, STAGE,
+            params=CameraParams(width=width, height=height, frames=len(indices), intrinsics=spec.intrinsics),
+        )).id)
     shown = sample_frames(indices)
     sheet = ctx.add(Node(
         "ingest/contact_sheet", contact_sheet, STAGE,
@@ -117,7 +112,7 @@ def build(ctx: Context) -> bool:
     ctx.outputs[STAGE] = {
         "frames": frames,
         "indices": indices,
-        "camera": Out(camera.id),
+        "camera": camera_ref,
         "sheet": Out(sheet.id),
         "fps": spec.fps or fps,
         "size": (width, height),
@@ -126,14 +121,11 @@ def build(ctx: Context) -> bool:
 
 
 def export(ctx: Context, out_dir: Path) -> list[Path]:
-    """Write what a person looks at: the contact sheet and the camera."""
+    """Write what a person looks at: source.mp4 (H.264), the contact sheet and the camera."""
     o = ctx.outputs[STAGE]
     d = out_dir / STAGE
     d.mkdir(parents=True, exist_ok=True)
-    sheet = ctx.read(o["sheet"], np.ndarray)
-    sheet_path = d / "contact_sheet.png"
-    if not cv2.imwrite(str(sheet_path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise ReclotheError(f"could not write {sheet_path}")
+    sheet_path = write_png(d / "contact_sheet.png", ctx.read(o["sheet"], np.ndarray))
     cam: Camera = ctx.read(o["camera"], Camera)
     cam_path = d / "camera.json"
     cam_path.write_text(json.dumps({
@@ -144,9 +136,12 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
         "K": cam.K[0].tolist(),
         "R": cam.R[0].tolist(),
         "t": cam.t[0].tolist(),
-        "convention": "OpenCV pinhole, world->camera [R|t], pixels from the top-left corner",
+        "static": bool(np.allclose(cam.R, cam.R[0]) and np.allclose(cam.t, cam.t[0])),
+        "convention": "OpenCV pinhole, world->camera [R|t], pixels from the top-left corner; per-frame values in the store",
     }, indent=2))
-    return [sheet_path, cam_path]
+    digests = [ctx.result.digests[o["frames"][i].node][o["frames"][i].output] for i in o["indices"]]
+    video = write_mp4(out_dir / "source.mp4", digests, lambda dg: ctx.store.read(dg).arrays["data"], float(o["fps"] or 25.0))
+    return [video, sheet_path, cam_path]
 
 
 def metrics(ctx: Context) -> dict[str, float]:

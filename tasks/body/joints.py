@@ -86,3 +86,16 @@ def within_limits(rotvecs: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     r = np.asarray(rotvecs, dtype=np.float32)
     lo, hi = JOINT_LIMITS[:, :, 0], JOINT_LIMITS[:, :, 1]
     return np.all((r >= lo - tol) & (r <= hi + tol), axis=-1)
+
+
+#: Parent of each major joint (index into MAJOR_JOINTS; -1 for the root), for drawing skeletons.
+PARENTS: tuple[int, ...] = tuple(
+    -1 if n == "root" else INDEX[p]
+    for n, p in zip(MAJOR_JOINTS, (
+        None, "root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01",
+        "spine01", "clavicle.L", "upperarm01.L", "lowerarm01.L",
+        "spine01", "clavicle.R", "upperarm01.R", "lowerarm01.R",
+        "root", "upperleg01.L", "lowerleg01.L",
+        "root", "upperleg01.R", "lowerleg01.R",
+    ))
+)

@@ -1,0 +1,226 @@
+"""Recipes: what happens in each synthetic sequence (motion, camera, lights), and the plan
+they expand to, frame by frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.spatial.transform import Rotation
+
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.body.joints import J, joint_index
+from tasks.body.model import Shape
+from tasks.synth.poses import interpolate, preset
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class MotionKey(_M):
+    """At time `t` [s] the body holds pose `preset`, turned `yaw_deg` about the vertical."""
+
+    t: float = Field(ge=0)
+    preset: str
+    yaw_deg: float = 0.0
+
+
+class LightSpec(_M):
+    """A point light: `position` [m], linear RGB `intensity` [W/sr]; with `orbit_radius` > 0 it
+    circles the vertical axis through `orbit_center` at the position's height, `orbit_turns`
+    times over the sequence, starting at the position's angle."""
+
+    position: tuple[float, float, float]
+    intensity: tuple[float, float, float]
+    orbit_radius: float = Field(default=0.0, ge=0)
+    orbit_center: tuple[float, float] = (0.0, 0.0)
+    orbit_turns: float = 1.0
+
+
+class CameraSpec(_M):
+    position: tuple[float, float, float] = (0.0, -5.6, 1.1)
+    target: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    hfov_deg: float = Field(default=45.0, gt=1, lt=170)
+    follow: bool = Field(default=False, description="pan to keep the actor centred (a slowly panning camera)")
+    follow_lag: float = Field(default=0.6, ge=0, le=1, description="how far the pan lags behind the actor, 0 none")
+
+
+class SynthParams(TaskParams):
+    """A synthetic sequence's full recipe (defaults: `yoga`)."""
+
+    frames: int = Field(default=299, ge=1)
+    width: int = Field(default=1920, ge=16)
+    height: int = Field(default=1080, ge=16)
+    fps: float = Field(default=25.0, gt=0)
+    shape: Shape = Shape(macro={"gender": 0.35, "age": 0.62, "height": 0.55, "weight": 0.45, "muscle": 0.55})
+    motion: tuple[MotionKey, ...] = (
+        MotionKey(t=0.0, preset="mountain", yaw_deg=-35),
+        MotionKey(t=1.6, preset="mountain", yaw_deg=-35),
+        MotionKey(t=3.2, preset="arms_up", yaw_deg=-10),
+        MotionKey(t=4.6, preset="arms_up", yaw_deg=5),
+        MotionKey(t=6.4, preset="forward_fold", yaw_deg=25),
+        MotionKey(t=7.4, preset="forward_fold", yaw_deg=30),
+        MotionKey(t=9.0, preset="warrior2", yaw_deg=50),
+        MotionKey(t=10.0, preset="warrior2", yaw_deg=45),
+        MotionKey(t=11.4, preset="tree", yaw_deg=10),
+        MotionKey(t=12.4, preset="tree", yaw_deg=-20),
+    )
+    walk_path: tuple[tuple[float, float], ...] = Field(
+        default=(), description="root (x, y) [m] waypoints walked at constant speed; empty: stand at the origin"
+    )
+    camera: CameraSpec = CameraSpec()
+    lights: tuple[LightSpec, ...] = (
+        LightSpec(position=(-2.2, -2.6, 2.6), intensity=(34.0, 22.0, 12.0)),
+        LightSpec(position=(2.4, -1.8, 2.0), intensity=(8.0, 16.0, 30.0)),
+    )
+    ambient: float = Field(default=0.05, ge=0, description="ambient radiance factor (white)")
+    loose_shirt: bool = False
+    noise_sigma: float = Field(default=1.5, ge=0, description="sensor noise, std. dev. in 8-bit sRGB levels")
+    spp: int = Field(default=4, ge=1)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> "SynthParams":
+        times = [k.t for k in self.motion]
+        if not self.motion or any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"motion keys need increasing times, got {times}")
+        for k in self.motion:
+            preset(k.preset)  # raises with the library's names
+        return self
+
+
+def yoga(**overrides: object) -> SynthParams:
+    return SynthParams.model_validate(overrides)
+
+
+def dynamic_light(**overrides: object) -> SynthParams:
+    base = {
+        "frames": 240,
+        "motion": [
+            {"t": 0.0, "preset": "mountain", "yaw_deg": 0}, {"t": 3.0, "preset": "t_pose", "yaw_deg": 0},
+            {"t": 6.0, "preset": "reach_left", "yaw_deg": 10}, {"t": 9.6, "preset": "mountain", "yaw_deg": 0},
+        ],
+        "lights": [
+            {"position": (2.2, 0.0, 2.2), "intensity": (60.0, 56.0, 48.0), "orbit_radius": 2.2, "orbit_turns": 1.0},
+            {"position": (0.0, -3.0, 2.5), "intensity": (4.0, 4.0, 5.0)},
+        ],
+        "ambient": 0.03,
+    }
+    return SynthParams.model_validate({**base, **overrides})
+
+
+def walk(**overrides: object) -> SynthParams:
+    cycle = ["walk_contact_l", "walk_pass_l", "walk_contact_r", "walk_pass_r"]
+    step = 0.28  # s per phase: a stride of ~1.1 s
+    keys = [{"t": round(i * step, 4), "preset": cycle[i % 4]} for i in range(int(6.0 / step) + 2)]
+    base = {
+        "frames": 150,
+        "motion": keys,
+        "walk_path": [(-1.6, 0.6), (-0.6, -0.1), (0.6, -0.2), (1.6, 0.5)],
+        "camera": {"position": (0.0, -6.0, 1.2), "target": (-1.0, 0.3, 1.0), "hfov_deg": 45.0, "follow": True},
+        "loose_shirt": True,
+    }
+    return SynthParams.model_validate({**base, **overrides})
+
+
+RECIPES = {"yoga": yoga, "dynamic_light": dynamic_light, "walk": walk}
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """Per frame (N frames): rotvecs (N, J, 3) float32 [rad] (root rotation included);
+    root_xy (N, 2) float32 [m] (the height comes from grounding the feet);
+    K (N, 3, 3), R (N, 3, 3), t (N, 3) float64 cameras; light_pos (N, L, 3) float32 [m];
+    light_rgb (N, L, 3) float32 [W/sr]; times (N,) float64 [s]."""
+
+    rotvecs: np.ndarray
+    root_xy: np.ndarray
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    light_pos: np.ndarray
+    light_rgb: np.ndarray
+    times: np.ndarray
+
+
+def look_at(position: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World->camera R, t (OpenCV: x right, y down, z forward) for a camera at `position`
+    looking at `target`, with world Z up."""
+    f = target - position
+    f = f / np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r = r / np.linalg.norm(r)
+    d = np.cross(f, r)
+    R = np.stack([r, d, f])
+    return R, -R @ position
+
+
+def _walk(times: np.ndarray, path: np.ndarray, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    pos_s = np.clip(times / max(duration, 1e-9), 0, 1) * s[-1]
+    xy = np.stack([np.interp(pos_s, s, path[:, 0]), np.interp(pos_s, s, path[:, 1])], axis=1)
+    ahead = np.stack([np.interp(np.minimum(pos_s + 0.1, s[-1]), s, path[:, k]) for k in (0, 1)], axis=1)
+    heading = ahead - xy
+    heading[np.linalg.norm(heading, axis=1) < 1e-9] = path[-1] - path[-2]
+    # the body faces -Y at rest: the yaw turning -Y onto the walking direction
+    yaw = np.arctan2(heading[:, 0], -heading[:, 1])
+    return xy, -yaw
+
+
+@task(version=1)
+def plan_sequence(params: SynthParams) -> SequencePlan:
+    """Expand a recipe into per-frame poses, cameras and lights."""
+    n = params.frames
+    times = np.arange(n, dtype=np.float64) / params.fps
+    keys = [(k.t, preset(k.preset)) for k in params.motion]
+    rot = interpolate(times, keys)
+    yaw = np.radians(np.interp(times, [k.t for k in params.motion], [k.yaw_deg for k in params.motion]))
+    if params.walk_path:
+        xy, path_yaw = _walk(times, np.asarray(params.walk_path, float), times[-1] if n > 1 else 1.0)
+        yaw = yaw + path_yaw
+    else:
+        xy = np.zeros((n, 2))
+    # the global turn is applied on top of the preset's own root rotation
+    root = Rotation.from_rotvec(rot[:, joint_index("root")])
+    turn = Rotation.from_rotvec(np.stack([np.zeros(n), np.zeros(n), yaw], axis=1))
+    rot[:, joint_index("root")] = (turn * root).as_rotvec().astype(np.float32)
+
+    cam = params.camera
+    f = (params.width / 2) / np.tan(np.radians(cam.hfov_deg) / 2)
+    K = np.array([[f, 0, params.width / 2], [0, f, params.height / 2], [0, 0, 1.0]])
+    Rs, ts = [], []
+    pos = np.asarray(cam.position, float)
+    target = np.asarray(cam.target, float)
+    for i in range(n):
+        tgt = target
+        if cam.follow:
+            tgt = target * cam.follow_lag + np.array([xy[i, 0], xy[i, 1], target[2]]) * (1 - cam.follow_lag)
+        R, t = look_at(pos, tgt)
+        Rs.append(R)
+        ts.append(t)
+    L = len(params.lights)
+    lp = np.zeros((n, L, 3), np.float32)
+    lr = np.zeros((n, L, 3), np.float32)
+    frac = times / max(times[-1], 1e-9) if n > 1 else np.zeros(1)
+    for j, light in enumerate(params.lights):
+        p = np.asarray(light.position, float)
+        if light.orbit_radius > 0:
+            c = np.asarray(light.orbit_center, float)
+            a0 = np.arctan2(p[1] - c[1], p[0] - c[0])
+            a = a0 + 2 * np.pi * light.orbit_turns * frac
+            lp[:, j] = np.stack([c[0] + light.orbit_radius * np.cos(a), c[1] + light.orbit_radius * np.sin(a), np.full(n, p[2])], 1)
+        else:
+            lp[:, j] = p
+        lr[:, j] = light.intensity
+    return SequencePlan(
+        rotvecs=rot.astype(np.float32), root_xy=xy.astype(np.float32),
+        K=np.repeat(K[None], n, axis=0), R=np.stack(Rs), t=np.stack(ts),
+        light_pos=lp, light_rgb=lr, times=times,
+    )
+
+
+__all__ = ["J", "RECIPES", "SequencePlan", "SynthParams", "plan_sequence"]
