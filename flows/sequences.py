@@ -9,7 +9,7 @@ from pathlib import Path
 
 from schemas.edits import Edits
 from schemas.errors import SpecError, UnknownSequenceError
-from schemas.sequence import ImageFolderSource, SequenceSpec, VideoSource
+from schemas.sequence import ImageFolderSource, SequenceSpec, SyntheticSource, VideoSource
 from schemas.yamlio import load_yaml
 from store.hashing import hash_struct
 
@@ -37,7 +37,12 @@ class Sequence:
     @property
     def index_id(self) -> str:
         """The store's id of this sequence's index (by name and where its spec/footage is)."""
-        where = str(self.spec_path.resolve()) if self.spec_path else str(self.source_path())
+        if self.spec_path:
+            where = str(self.spec_path.resolve())
+        elif isinstance(self.spec.source, SyntheticSource):
+            where = f"synthetic:{self.spec.source.recipe}"
+        else:
+            where = str(self.source_path())
         return hash_struct("sequence-index", self.name, where)
 
     def source_path(self) -> Path:

@@ -41,3 +41,11 @@ def shared_path(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"{p} is absent (development data lives beside the repository)")
     return p
+
+
+@pytest.fixture(scope="session")
+def body():
+    """One anny body model for the whole session (its first build on a machine takes ~45 s)."""
+    from tasks.body.model import BodyModel
+
+    return BodyModel()

@@ -7,14 +7,9 @@ import pytest
 
 from schemas.errors import InputError
 from tasks.body.joints import JOINT_LIMITS, MAJOR_JOINTS, clamp_to_limits, joint_index, within_limits
-from tasks.body.model import BodyModel, Pose, Shape
+from tasks.body.model import Pose, Shape
 
 pytestmark = pytest.mark.body
-
-
-@pytest.fixture(scope="session")
-def body() -> BodyModel:
-    return BodyModel()
 
 
 def stature(body, shape):

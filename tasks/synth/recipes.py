@@ -166,9 +166,9 @@ def _walk(times: np.ndarray, path: np.ndarray, duration: float) -> tuple[np.ndar
     ahead = np.stack([np.interp(np.minimum(pos_s + 0.1, s[-1]), s, path[:, k]) for k in (0, 1)], axis=1)
     heading = ahead - xy
     heading[np.linalg.norm(heading, axis=1) < 1e-9] = path[-1] - path[-2]
-    # the body faces -Y at rest: the yaw turning -Y onto the walking direction
+    # the body faces -Y at rest; turning (0, -1) by yaw about Z gives (sin yaw, -cos yaw)
     yaw = np.arctan2(heading[:, 0], -heading[:, 1])
-    return xy, -yaw
+    return xy, yaw
 
 
 @task(version=1)

@@ -1,0 +1,152 @@
+"""Synthetic sequences: recipes, motion, clothing, and generation through the engine."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from flows.pipeline import augment, evaluate
+from flows.run import Runner
+from flows.sequences import Sequence
+from schemas.edits import Edits
+from schemas.errors import SpecError
+from schemas.sequence import SequenceSpec, SyntheticSource
+from store import Store
+from tasks.body.joints import joint_index
+from tasks.body.model import Pose, Shape
+from tasks.synth.frame import BodyFrame
+from tasks.synth.poses import POSES, interpolate, preset
+from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence, walk
+from tasks.synth.scene import REGIONS, ClothingParams, assign_regions, dress
+
+pytestmark = pytest.mark.body
+
+
+def tiny(tmp_path, recipe="yoga", **params) -> Sequence:
+    p = {"frames": 4, "fps": 1.0, "width": 96, "height": 64, "spp": 1, **params}
+    spec = SequenceSpec(name=f"{recipe}-tiny", source=SyntheticSource(recipe=recipe, params=p))
+    return Sequence(spec, tmp_path, Edits(), tmp_path / "e.yaml", spec_path=tmp_path / f"{recipe}-tiny.yaml")
+
+
+def test_recipes_validate_and_name_bad_fields():
+    for name, make in RECIPES.items():
+        assert isinstance(make(), SynthParams), name
+    with pytest.raises(ValueError, match="frames"):
+        SynthParams(frames=0)
+    with pytest.raises(ValueError, match="unknown pose preset .lotus.; the library has"):
+        SynthParams(motion=[{"t": 0, "preset": "lotus"}])
+    with pytest.raises(ValueError, match="increasing times"):
+        SynthParams(motion=[{"t": 1, "preset": "tree"}, {"t": 1, "preset": "tree"}])
+
+
+def test_spec_errors_point_into_the_spec(tmp_path, store):
+    with Runner(store, scheduler="sync") as r:
+        with pytest.raises(SpecError, match=r"source.params.colour.*Extra inputs"):
+            augment(tiny(tmp_path, colour=3), store, r, out_dir=None)
+        bad = tiny(tmp_path)
+        bad = Sequence(bad.spec.model_copy(update={"source": SyntheticSource(recipe="ballet")}), tmp_path, Edits(), tmp_path / "e.yaml")
+        with pytest.raises(SpecError, match="unknown recipe; recipes are dynamic_light, walk, yoga"):
+            augment(bad, store, r, out_dir=None)
+
+
+def test_interpolation_hits_keys_and_eases():
+    a, b = preset("mountain"), preset("arms_up")
+    out = interpolate(np.array([0.0, 0.5, 1.0, 2.0]), [(0.0, a), (1.0, b)])
+    np.testing.assert_allclose(out[0], a, atol=1e-6)
+    np.testing.assert_allclose(out[2], b, atol=1e-6)
+    np.testing.assert_allclose(out[3], b, atol=1e-6)
+    L = joint_index("upperarm01.L")
+    assert b[L, 1] < out[1, L, 1] < a[L, 1]
+    assert set(POSES) >= {"mountain", "arms_up", "forward_fold", "warrior2", "tree"}
+
+
+def test_walk_plan_moves_along_the_path_facing_forward():
+    p = walk(frames=20, width=64, height=48)
+    plan = plan_sequence(p)
+    d = plan.root_xy[-1] - plan.root_xy[0]
+    assert d[0] > 2.5  # walked left to right
+    # the body's front (-Y at rest) turned by the root yaw points along the motion
+    from scipy.spatial.transform import Rotation
+
+    front = Rotation.from_rotvec(plan.rotvecs[10, joint_index("root")]).apply([0, -1.0, 0])
+    step = plan.root_xy[11] - plan.root_xy[9]
+    assert np.dot(front[:2], step / np.linalg.norm(step)) > 0.8
+    # the camera pans to follow: its forward axis turns with the actor
+    assert np.degrees(np.arccos(np.clip(plan.R[0][2] @ plan.R[-1][2], -1, 1))) > 5
+
+
+def test_clothing_regions(body):
+    out = body.forward(Shape(), [Pose.rest()])
+    v, j = out.vertices[0], out.joints[0]
+    region = assign_regions(v, j, body.body_part, ClothingParams())
+    top = int(np.argmax(v[:, 2]))
+    assert REGIONS[region[top]] == "hair"
+    assert REGIONS[region[int(np.argmin(v[:, 2]))]] == "shoes"
+    chest = np.argmin(np.linalg.norm(v - (j[joint_index("spine02")] + [0, -0.12, 0]), axis=1))
+    assert REGIONS[region[chest]] == "shirt"
+    knee = np.argmin(np.linalg.norm(v - j[joint_index("lowerleg01.L")], axis=1))
+    assert REGIONS[region[knee]] == "legs"
+    c = dress(v, j, body.body_part, body.faces, ClothingParams(loose_shirt=True))
+    assert len(c.shirt_faces) > 1000 and c.shirt_offset.max() > 0.05 and c.shirt_offset[region != 2].max() == 0
+    assert c.albedo.shape == (len(v), 3) and 0 <= c.albedo.min() and c.albedo.max() <= 1
+
+
+def run_tiny(tmp_path, seq, name):
+    st = Store(tmp_path / name)
+    st.check_writable()
+    with Runner(st, scheduler="sync") as r:
+        ctx, summary = augment(seq, st, r, out_dir=tmp_path / f"out-{name}")
+    return st, ctx, summary
+
+
+def test_generation_is_deterministic_cached_and_consistent(tmp_path):
+    seq = tiny(tmp_path, loose_shirt=True)
+    st_a, ctx_a, first = run_tiny(tmp_path, seq, "a")
+    st_b, ctx_b, _ = run_tiny(tmp_path, seq, "b")
+    assert ctx_a.result.digests == ctx_b.result.digests  # byte-identical artifacts
+    with Runner(st_a, scheduler="sync") as r:
+        _, again = augment(seq, st_a, r, out_dir=None)
+    assert again["computed"] == 0 and again["cache_hits"] == first["nodes"]
+    o = ctx_a.outputs["synth"]
+    for i, ref in o["masks"].items():
+        mask = ctx_a.read(ref, np.ndarray)
+        assert mask.dtype == bool and 0.02 < mask.mean() < 0.6
+        body = ctx_a.read(o["bodies"][i], BodyFrame)
+        assert abs(float(body.vertices[:, 2].min())) < 1e-5  # standing on the floor
+    with Runner(st_a, scheduler="sync") as r:
+        m = evaluate(seq, st_a, r, stage="synth")
+    assert m["frames"] == 4 and m["joints_in_mask_frac"] > 0.95
+    out = tmp_path / "out-a"
+    assert (out / "synth" / "truth_sheet.png").exists() and (out / "source.mp4").exists()
+
+
+def test_a_recipe_change_recomputes_only_what_it_touches(tmp_path):
+    seq = tiny(tmp_path)
+    st, ctx, first = run_tiny(tmp_path, seq, "a")
+    with Runner(st, scheduler="sync") as r:
+        ctx2, second = augment(tiny(tmp_path, noise_sigma=3.0), st, r, out_dir=None)
+    ran = set(ctx2.result.ran)
+    assert {n for n in ran if n.startswith("synth/render/")} == {f"synth/render/{i:06d}" for i in range(4)}
+    assert not any(n.startswith(("synth/body/", "synth/rest", "synth/room", "synth/clothing")) for n in ran)
+
+
+def test_yoga_small_end_to_end_preview(tmp_path, monkeypatch):
+    from tests.conftest import ROOT
+    from typer.testing import CliRunner
+    from flows.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["augment", "yoga-small", "--sequences", str(ROOT / "sequences"), "--scheduler", "sync", "-q"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    video = tmp_path / "out" / "yoga-small" / "source.mp4"
+    import imageio_ffmpeg
+
+    probe = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(video)], capture_output=True, text=True).stderr
+    assert "h264" in probe and "yuv420p" in probe and "480x270" in probe
+    res = CliRunner().invoke(app, ["eval", "yoga-small", "--sequences", str(ROOT / "sequences"), "--stage", "synth", "--json", "--scheduler", "sync"])
+    m = json.loads(res.output)
+    assert m["frames"] == 30 and m["joints_in_mask_frac"] > 0.95 and m["actor_luma_std"] > 1.0
