@@ -26,6 +26,10 @@ from store import Store
 log = logging.getLogger(__name__)
 
 
+class Cancelled(Exception):
+    """A node dropped because another one failed first."""
+
+
 class NodeFailed(ReclotheError):
     def __init__(self, node: str, error: BaseException):
         self.node = node
@@ -83,6 +87,9 @@ class SyncExecutor:
     def pending(self) -> int:
         return len(self.queue)
 
+    def cancel(self) -> None:
+        self.queue.clear()
+
     def next_done(self) -> tuple[str, dict[str, Any] | None, BaseException | None]:
         node_id, payload = self.queue.popleft()
         try:
@@ -130,7 +137,8 @@ class DaskExecutor:
                     processes=True,
                     host="127.0.0.1",
                     dashboard_address="127.0.0.1:0",
-                    silence_logs=logging.ERROR,
+                    # failed nodes are reported by the runner, with their node id, once
+                    silence_logs=logging.CRITICAL,
                 )
             self.client = Client(self._cluster)
         else:
@@ -164,11 +172,19 @@ class DaskExecutor:
         self._n -= 1
         node_id = self._ids.pop(fut.key)
         try:
+            if fut.cancelled():
+                return node_id, None, Cancelled(node_id)
             return node_id, fut.result(), None
         except Exception as exc:
             return node_id, None, exc
         finally:
             fut.release()
+
+    def cancel(self) -> None:
+        """Drop every node not yet finished (after a failure: no point computing the rest)."""
+        futs = list(self._ac.futures) if hasattr(self._ac, "futures") else []
+        if futs:
+            self.client.cancel(futs)
 
     def close(self) -> None:
         self.client.close()
@@ -328,10 +344,14 @@ class Runner:
                     break
                 nid, out, err = self.executor().next_done()
                 in_flight -= 1
+                if isinstance(err, Cancelled):
+                    continue
                 if err is not None:
                     res.failed[nid] = f"{type(err).__name__}: {err}"
                     if failure is None:
                         failure = NodeFailed(nid, err)
+                        self.executor().cancel()
+                        in_flight = self.executor().pending()
                     continue
                 res.task_s += float(out.get("wall_s", 0.0))
                 res.exec_s += float(out.get("exec_s", 0.0))

@@ -120,8 +120,11 @@ def test_failure_names_the_node_and_keeps_completed_work(store, runner):
     g.add(Node("toy/fails", t.fails, "toy", inputs={"x": Out("toy/add/0")}))
     with pytest.raises(NodeFailed, match="toy/fails.*expected nothing, got shape"):
         runner.run(g)
+    committed = {store.manifest(k).node for k in store.iter_keys()}
+    assert "toy/add/0" in committed and "toy/fails" not in committed
     res = Runner(store, scheduler="sync").run(fan_graph(2))
-    assert res.computed == 0  # everything else was committed before the failure was raised
+    assert not set(res.ran) & committed  # what completed before the failure is kept
+    assert res.hits + res.computed == len(fan_graph(2))
 
 
 def test_graph_rejects_unknown_inputs_and_duplicates():
@@ -161,3 +164,18 @@ def test_local_processes_match_sync(tmp_path):
         rb = r.run(fan_graph(3))
     assert ra.digests == rb.digests and ra.keys == rb.keys
     assert rb.computed == len(fan_graph(3))
+
+
+def test_a_failure_on_local_workers_stops_the_run_and_names_the_node(tmp_path):
+    from store import Store
+
+    st = Store(tmp_path / "s")
+    g = fan_graph(2)
+    g.add(Node("toy/fails", t.fails, "toy", inputs={"x": Out("toy/add/0")}))
+    for f in range(20):  # plenty of slow work that should not all run after the failure
+        g.add(Node(f"toy/slow/{f}", t.add, "toy", params=t.AddParams(k=f, sleep_s=0.3), inputs={"x": Out("toy/add/1")}))
+    with Runner(st, scheduler="processes", workers=2) as r:
+        with pytest.raises(NodeFailed, match="toy/fails"):
+            r.run(g)
+    done = sum(1 for k in st.iter_keys() if st.manifest(k).node.startswith("toy/slow/"))
+    assert done < 20
