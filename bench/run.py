@@ -12,6 +12,7 @@ engine.*: a graph of FRAMES x 15 trivial per-frame tasks (a chain of 15 per fram
 - engine.overhead_frac: (wall - ideal) / ideal for OVERHEAD_FRAMES x 15 tasks of 50 ms on
   2 local worker processes, ideal = sum of the tasks' own times / 2; worker start-up is
   reported apart as engine.cluster_start_s.
+body.*, render.*: see bench_body_render; synth.*: see bench_synth.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from bench.tasks import TickParams, tick, tick_source
 from flows import codehash
@@ -100,6 +103,64 @@ def bench_engine(frames: int, overhead_frames: int, workers: int) -> dict[str, f
     return out
 
 
+def bench_body_render() -> dict[str, float]:
+    """body.forward_ms (one pose, shape fixed), body.model_build_s (warm cache), and the
+    1080p render of the yoga actor (2 lights, shadows, AO, 4 spp, noise): render.frame_1080p_s."""
+    from tasks.body.model import BodyModel, Pose, Shape
+    from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, dress_rest, pose_frame, render_frame, rest_body
+    from tasks.synth.recipes import plan_sequence, yoga
+    from tasks.synth.scene import ClothingParams, RoomParams, build_room
+
+    out: dict[str, float] = {}
+    t0 = time.perf_counter()
+    body = BodyModel()
+    out["body.model_build_s"] = round(time.perf_counter() - t0, 3)
+    shape = Shape(macro={"height": 0.6})
+    body.forward(shape, [Pose.rest()])
+    times = []
+    for a in np.linspace(0, 1.5, 20):
+        pose = Pose.from_joints({"upperarm01.L": [0, -a, 0], "lowerleg01.R": [a, 0, 0]})
+        t = time.perf_counter()
+        body.forward(shape, [pose])
+        times.append(time.perf_counter() - t)
+    out["body.forward_ms"] = round(1e3 * statistics.median(times), 3)
+    p = yoga()
+    plan = plan_sequence(p)
+    room = build_room(RoomParams())
+    rest = rest_body(body, ShapeParams(shape=p.shape))
+    clothing = dress_rest(rest, ClothingParams())
+    frame = pose_frame(plan, body, PoseFrameParams(frame=100, shape=p.shape))
+    params = RenderFrameParams(frame=100, width=p.width, height=p.height, spp=4)
+    render_frame(frame, rest, clothing, room, plan, params.model_copy(update={"width": 64, "height": 36}))  # warm-up
+    t = time.perf_counter()
+    render_frame(frame, rest, clothing, room, plan, params)
+    out["render.frame_1080p_s"] = round(time.perf_counter() - t, 3)
+    return out
+
+
+def bench_synth(names: list[str], workers: int) -> dict[str, float]:
+    """Generating whole synthetic sequences through the engine on local workers, then a
+    fully cached re-run: synth.<name>_generate_s, synth.<name>_cached_rerun_s."""
+    from flows import sequences
+    from flows.pipeline import augment
+
+    out: dict[str, float] = {}
+    seq_dir = Path(__file__).resolve().parents[1] / "sequences"
+    for name in names:
+        seq = sequences.load(name, seq_dir)
+        key = name.replace("-", "_")
+        with tempfile.TemporaryDirectory() as tmp:
+            store = Store(Path(tmp) / "store")
+            store.check_writable()
+            for label in ("generate", "cached_rerun"):
+                t0 = time.perf_counter()
+                with Runner(store, scheduler="processes", workers=workers) as r:
+                    augment(seq, store, r, out_dir=Path(tmp) / "out")
+                out[f"synth.{key}_{label}_s"] = round(time.perf_counter() - t0, 2)
+                print(f"  {name} {label}: {out[f'synth.{key}_{label}_s']} s", flush=True)
+    return out
+
+
 def machine() -> dict[str, object]:
     return {
         "machine.cpus": os.cpu_count() or 0,
@@ -114,14 +175,22 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
+    ap.add_argument("--only", default="engine,body,synth", help="comma-separated: engine, body (body + render), synth")
     a = ap.parse_args()
+    only = set(a.only.split(","))
     frames, overhead_frames = (30, 4) if a.quick else (300, 40)
     results = json.loads(a.output.read_text()) if a.output.exists() else {}
-    results.update(bench_engine(frames, overhead_frames, a.workers))
+    if "engine" in only:
+        results.update(bench_engine(frames, overhead_frames, a.workers))
+    if "body" in only:
+        results.update(bench_body_render())
+    if "synth" in only:
+        small = ["yoga-small", "dynamic_light-small", "walk-small"]
+        results.update(bench_synth(small if a.quick else [*small, "yoga"], a.workers))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
-    print(json.dumps({k: v for k, v in results.items() if k.startswith("engine.")}, indent=2))
+    print(json.dumps({k: v for k, v in results.items() if not k.startswith("machine.")}, indent=2))
 
 
 if __name__ == "__main__":

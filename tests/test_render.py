@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from schemas.errors import InputError
-from tasks.render.color import hsv_to_rgb, linear_to_srgb, rgb_to_hsv, srgb_to_linear
+from tasks.render.color import hsv_to_rgb, linear_to_srgb, linear_to_srgb8, linear_to_srgb_fast, rgb_to_hsv, srgb_to_linear
 from tasks.render.embree import (
     AOParams,
     Mesh,
@@ -169,6 +169,8 @@ def test_vertex_motion_of_a_translating_point():
 def test_colour_conversions_round_trip():
     rgb = np.random.default_rng(0).random((100, 3)).astype(np.float32)
     np.testing.assert_allclose(srgb_to_linear(linear_to_srgb(rgb)), rgb, atol=1e-5)
+    np.testing.assert_allclose(linear_to_srgb_fast(rgb), linear_to_srgb(rgb), atol=1e-4)
+    np.testing.assert_array_equal(linear_to_srgb8(rgb), np.rint(linear_to_srgb(rgb) * 255).astype(np.uint8))
     np.testing.assert_allclose(hsv_to_rgb(rgb_to_hsv(rgb)), rgb, atol=1e-5)
     assert rgb_to_hsv(np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))[:, 0].tolist() == pytest.approx([0, 1 / 3, 2 / 3])
 

@@ -27,6 +27,16 @@ _LUT_SIZE = 1 << 16
 _SRGB8_LUT = to_uint8(linear_to_srgb(np.linspace(0.0, 1.0, _LUT_SIZE, dtype=np.float64)))
 
 
+_SRGB_LUT = linear_to_srgb(np.linspace(0.0, 1.0, _LUT_SIZE, dtype=np.float64))
+
+
+def linear_to_srgb_fast(linear: np.ndarray) -> np.ndarray:
+    """linear_to_srgb through a 65,536-entry table: within 1e-4 of the exact curve (0.03 of
+    an 8-bit level), several times faster on whole frames."""
+    i = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0) * np.float32(_LUT_SIZE - 1)
+    return _SRGB_LUT[np.rint(i).astype(np.int32)]
+
+
 def linear_to_srgb8(linear: np.ndarray) -> np.ndarray:
     """`(..., 3)` linear float -> uint8 sRGB through a 65,536-entry table (fast on big images)."""
     i = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0) * np.float32(_LUT_SIZE - 1)

@@ -11,7 +11,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.model import BodyModel, Pose, Shape
-from tasks.render.color import linear_to_srgb
+from tasks.render.color import linear_to_srgb_fast
 from tasks.render.embree import AOParams, Mesh, PointLight, RenderParams, View, ambient_occlusion, render
 from tasks.synth.recipes import SequencePlan
 from tasks.camera import Camera
@@ -124,10 +124,10 @@ def render_frame(body: BodyFrame, rest: RestBody, clothing: Clothing, room: Room
     lights = [PointLight(plan.light_pos[i, j], plan.light_rgb[i, j]) for j in range(plan.light_pos.shape[1])]
     view = View(plan.K[i], plan.R[i], plan.t[i], params.width, params.height)
     res = render(actor + rooms, lights, view, RenderParams(spp=params.spp, ambient=(params.ambient,) * 3, seed=params.seed + i))
-    srgb = linear_to_srgb(res.linear) * 255.0
+    srgb = linear_to_srgb_fast(res.linear) * np.float32(255.0)
     if params.noise_sigma > 0:
         rng = np.random.default_rng([params.seed, i, 7])
-        srgb = srgb + rng.normal(0.0, params.noise_sigma, srgb.shape)
+        srgb = srgb + rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(params.noise_sigma)
     rgb = np.clip(np.rint(srgb), 0, 255).astype(np.uint8)
     alpha = res.coverage[: len(actor)].sum(axis=0).clip(0, 1).astype(np.float32)
     return SynthFrame(rgb=rgb, mask=alpha >= 0.5, alpha=alpha, depth=res.depth)
