@@ -142,6 +142,25 @@ def augment(
 
 
 @app.command()
+def preview(
+    seq: Annotated[str | None, typer.Argument(help="sequence name: sequences/SEQ.yaml")] = None,
+    video: VideoOpt = None,
+    store: StoreOpt = DEFAULT_STORE,
+    out: OutOpt = Path(DEFAULT_OUT),
+    scheduler: SchedOpt = "processes",
+    workers: WorkersOpt = None,
+    sequences: SeqDirOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+) -> None:
+    """Decode (or render) a sequence and write OUT/SEQ/source.mp4 and its contact sheets, nothing more.
+
+    Example: [bold]reclothe preview yoga-small[/]  ·  [bold]reclothe preview --video clip.mp4[/]
+    """
+    augment(seq=seq, video=video, stage="synth", store=store, out=out, scheduler=scheduler, workers=workers,
+            sequences=sequences, quiet=quiet)
+
+
+@app.command()
 def status(
     seq: Annotated[str | None, typer.Argument(help="sequence name")] = None,
     video: VideoOpt = None,

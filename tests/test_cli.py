@@ -32,7 +32,7 @@ def run(*args):
 def test_help_documents_every_command_with_an_example():
     code, out = run("--help")
     assert code == 0
-    for cmd in ("augment", "status", "show", "gc", "eval", "sequences"):
+    for cmd in ("augment", "preview", "status", "show", "gc", "eval", "sequences"):
         assert cmd in out
         c, text = run(cmd, "--help")
         assert c == 0 and "Example" in text, cmd

@@ -33,7 +33,10 @@ def tiny(tmp_path, recipe="yoga", **params) -> Sequence:
 
 def test_recipes_validate_and_name_bad_fields():
     for name, make in RECIPES.items():
-        assert isinstance(make(), SynthParams), name
+        extra = {"bvh": "x.bvh"} if name == "mocap" else {}
+        assert isinstance(make(**extra), SynthParams), name
+    with pytest.raises(ValueError, match="needs `bvh`"):
+        RECIPES["mocap"]()
     with pytest.raises(ValueError, match="frames"):
         SynthParams(frames=0)
     with pytest.raises(ValueError, match="unknown pose preset .lotus.; the library has"):
@@ -48,7 +51,7 @@ def test_spec_errors_point_into_the_spec(tmp_path, store):
             augment(tiny(tmp_path, colour=3), store, r, out_dir=None)
         bad = tiny(tmp_path)
         bad = Sequence(bad.spec.model_copy(update={"source": SyntheticSource(recipe="ballet")}), tmp_path, Edits(), tmp_path / "e.yaml")
-        with pytest.raises(SpecError, match="unknown recipe; recipes are dynamic_light, walk, yoga"):
+        with pytest.raises(SpecError, match="unknown recipe; recipes are dynamic_light, mocap, walk, yoga"):
             augment(bad, store, r, out_dir=None)
 
 
@@ -150,3 +153,18 @@ def test_yoga_small_end_to_end_preview(tmp_path, monkeypatch):
     res = CliRunner().invoke(app, ["eval", "yoga-small", "--sequences", str(ROOT / "sequences"), "--stage", "synth", "--json", "--scheduler", "sync"])
     m = json.loads(res.output)
     assert m["frames"] == 30 and m["joints_in_mask_frac"] > 0.95 and m["actor_luma_std"] > 1.0
+
+
+def test_a_bvh_capture_drives_a_sequence(tmp_path):
+    from tests.test_bvh import TPOSE
+
+    (tmp_path / "arm.bvh").write_text(TPOSE)
+    seq = tiny(tmp_path, recipe="mocap", bvh="arm.bvh", frames=2, fps=25.0)
+    st, ctx, summary = run_tiny(tmp_path, seq, "m")
+    assert "synth/mocap" in ctx.graph.nodes and summary["computed"] == summary["nodes"]
+    b0, b1 = (ctx.read(ctx.outputs["synth"]["bodies"][i], BodyFrame) for i in (0, 1))
+    el, wr = joint_index("lowerarm01.L"), joint_index("wrist.L")
+    assert (b1.joints[wr] - b1.joints[el])[2] > 0.15 > (b0.joints[wr] - b0.joints[el])[2]  # the arm goes up
+    missing = tiny(tmp_path, recipe="mocap", bvh="nope.bvh")
+    with Runner(st, scheduler="sync") as r, pytest.raises(Exception, match=r"BVH capture .*nope.bvh does not exist"):
+        augment(missing, st, r, out_dir=None)

@@ -12,16 +12,20 @@ import numpy as np
 
 from pydantic import ValidationError
 
-from flows.graph import Node, Out, Resource
+from flows.graph import FileInput, Node, Out, Resource
 from flows.media import write_png
 from flows.stages import Context
-from schemas.errors import ReclotheError, SpecError
+from schemas.errors import InputError, ReclotheError, SpecError
+from store.hashing import file_digest
 from schemas.sequence import SyntheticSource
 from tasks.body.model import BodyConfig, load_body_model
 from tasks.ingest.contact import ContactSheetParams, contact_sheet, sample_frames
 from tasks.camera import Camera
 from tasks.synth.frame import (
     BodyFrame,
+    MocapParams,
+    motion_from_bvh,
+    plan_from_motion,
     PlanCameraParams,
     PoseFrameParams,
     RenderFrameParams,
@@ -60,9 +64,20 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
     indices = ctx.seq.spec.frames.indices(p.frames)
     if not indices:
         raise ReclotheError(f"sequence {ctx.seq.name!r}: frames {ctx.seq.spec.frames} select nothing of {p.frames}")
-    plan = ctx.add(Node("synth/plan", plan_sequence, STAGE, params=p))
     room = ctx.add(Node("synth/room", build_room, STAGE, params=RoomParams(seed=p.seed)))
     rest = ctx.add(Node("synth/rest", rest_body, STAGE, params=ShapeParams(shape=p.shape), resources={"body": BODY}))
+    if p.bvh:
+        path = ctx.seq.spec.resolve(p.bvh, ctx.seq.base_dir).resolve()
+        if not path.is_file():
+            raise InputError(f"sequence {ctx.seq.name!r}: the BVH capture {path} does not exist")
+        motion = ctx.add(Node(
+            "synth/mocap", motion_from_bvh, STAGE, inputs={"rest": Out(rest.id)},
+            files={"bvh": FileInput(str(path), file_digest(path))},
+            params=MocapParams(fps=p.fps, start=p.bvh_start, frames=p.frames),
+        ))
+        plan = ctx.add(Node("synth/plan", plan_from_motion, STAGE, inputs={"motion": Out(motion.id)}, params=p))
+    else:
+        plan = ctx.add(Node("synth/plan", plan_sequence, STAGE, params=p))
     clothing = ctx.add(Node(
         "synth/clothing", dress_rest, STAGE, inputs={"rest": Out(rest.id)},
         params=ClothingParams(loose_shirt=p.loose_shirt, seed=p.seed),

@@ -80,6 +80,8 @@ class SynthParams(TaskParams):
     loose_shirt: bool = False
     noise_sigma: float = Field(default=1.5, ge=0, description="sensor noise, std. dev. in 8-bit sRGB levels")
     spp: int = Field(default=4, ge=1)
+    bvh: str | None = Field(default=None, description="a BVH capture driving the body instead of `motion` (path relative to the spec)")
+    bvh_start: int = Field(default=0, ge=0, description="first BVH frame used")
     seed: int = 0
 
     @model_validator(mode="after")
@@ -126,7 +128,18 @@ def walk(**overrides: object) -> SynthParams:
     return SynthParams.model_validate({**base, **overrides})
 
 
-RECIPES = {"yoga": yoga, "dynamic_light": dynamic_light, "walk": walk}
+def mocap(**overrides: object) -> SynthParams:
+    """A BVH capture (`bvh`, required) performed in the room, the camera following."""
+    if "bvh" not in overrides:
+        raise ValueError("the mocap recipe needs `bvh`: a BVH file, relative to the spec")
+    base = {
+        "frames": 150,
+        "camera": {"position": (0.0, -6.5, 1.2), "target": (0.0, 0.0, 1.0), "hfov_deg": 50.0, "follow": True, "follow_lag": 0.3},
+    }
+    return SynthParams.model_validate({**base, **overrides})
+
+
+RECIPES = {"yoga": yoga, "dynamic_light": dynamic_light, "walk": walk, "mocap": mocap}
 
 
 @dataclass(frozen=True)
@@ -189,6 +202,15 @@ def plan_sequence(params: SynthParams) -> SequencePlan:
     turn = Rotation.from_rotvec(np.stack([np.zeros(n), np.zeros(n), yaw], axis=1))
     rot[:, joint_index("root")] = (turn * root).as_rotvec().astype(np.float32)
 
+    K, R, t, lp, lr = cameras_and_lights(params, xy, times)
+    return SequencePlan(rotvecs=rot.astype(np.float32), root_xy=xy.astype(np.float32), K=K, R=R, t=t,
+                        light_pos=lp, light_rgb=lr, times=times)
+
+
+def cameras_and_lights(params: SynthParams, xy: np.ndarray, times: np.ndarray):
+    """Per-frame K (N, 3, 3), R (N, 3, 3), t (N, 3) and light positions / intensities (N, L, 3),
+    the camera following the actor's root path `xy` (N, 2) when the recipe asks for it."""
+    n = len(times)
     cam = params.camera
     f = (params.width / 2) / np.tan(np.radians(cam.hfov_deg) / 2)
     K = np.array([[f, 0, params.width / 2], [0, f, params.height / 2], [0, 0, 1.0]])
@@ -216,11 +238,7 @@ def plan_sequence(params: SynthParams) -> SequencePlan:
         else:
             lp[:, j] = p
         lr[:, j] = light.intensity
-    return SequencePlan(
-        rotvecs=rot.astype(np.float32), root_xy=xy.astype(np.float32),
-        K=np.repeat(K[None], n, axis=0), R=np.stack(Rs), t=np.stack(ts),
-        light_pos=lp, light_rgb=lr, times=times,
-    )
+    return np.repeat(K[None], n, axis=0), np.stack(Rs), np.stack(ts), lp, lr
 
 
 __all__ = ["J", "RECIPES", "SequencePlan", "SynthParams", "plan_sequence"]
