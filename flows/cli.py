@@ -18,7 +18,7 @@ from flows import sequences as seqs
 from flows.progress import RichProgress
 from flows.registry import STAGES, stage_names
 from flows.run import NodeFailed, Runner
-from schemas.errors import ReclotheError, StoreError
+from schemas.errors import ReclotheError
 from store import Store
 
 DEFAULT_STORE = ".reclothe/store"

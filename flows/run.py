@@ -111,8 +111,9 @@ def _execute_here(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
 
 
 def _warm_up() -> bool:
-    import flows.worker  # noqa: F401  (zarr, numpy, pydantic and the codec come with it)
+    import importlib
 
+    importlib.import_module("flows.worker")  # zarr, numpy, pydantic and the codec come with it
     return True
 
 

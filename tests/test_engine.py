@@ -13,7 +13,6 @@ from flows.codec import decode, encode
 from flows.graph import Graph, GraphError, Node, Out, chain_order
 from flows.run import NodeFailed, Runner
 from schemas.edits import Edits, PoseKeyframe
-from schemas.params import NoParams
 from tests import toytasks as t
 from tests.conftest import ROOT, worker_env
 from tests.graphs import chain_graph, fan_graph, sign_only

@@ -12,7 +12,7 @@ from flows.sequences import Sequence, from_path
 from schemas.edits import Edits
 from schemas.errors import InputError
 from schemas.params import NoParams
-from schemas.sequence import FrameRange, ImageFolderSource, Intrinsics, SequenceSpec, VideoSource
+from schemas.sequence import FrameRange, Intrinsics, SequenceSpec, VideoSource
 from tasks.camera import Camera
 from tasks.ingest.camera import CameraParams, make_camera
 from tasks.ingest.contact import ContactSheetParams, contact_sheet, sample_frames

@@ -23,9 +23,6 @@ from tasks.ingest.contact import ContactSheetParams, contact_sheet, sample_frame
 from tasks.camera import Camera
 from tasks.synth.frame import (
     BodyFrame,
-    MocapParams,
-    motion_from_bvh,
-    plan_from_motion,
     PlanCameraParams,
     PoseFrameParams,
     RenderFrameParams,
@@ -36,6 +33,7 @@ from tasks.synth.frame import (
     render_frame,
     rest_body,
 )
+from tasks.synth.mocap import MocapParams, motion_from_bvh, plan_from_motion
 from tasks.synth.preview import AnnotateParams, annotate
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence
 from tasks.synth.scene import ClothingParams, RoomParams, build_room
