@@ -158,6 +158,7 @@ def test_textured_mesh_lookup():
     m = Mesh(v, [[0, 1, 2], [0, 2, 3]], uv=uv, uv_faces=[[0, 1, 2], [0, 2, 3]], texture=tex)
     res = render([m], [], view(), RenderParams(spp=1, jitter=False, ambient=(1, 1, 1)))
     assert res.linear[5, 5].tolist() == pytest.approx([1, 0, 0]) and res.linear[H - 5, W - 5].tolist() == pytest.approx([0, 0, 1])
+    np.testing.assert_allclose(res.albedo[5, 5], [1, 0, 0], atol=1e-6)  # the G-buffer's interpolated colour
 
 
 def test_vertex_motion_of_a_translating_point():

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -112,7 +112,8 @@ class RenderResult:
     alpha (H, W) float32 coverage of any object; coverage (N, H, W) float32 per object;
     from one ray through each pixel centre: depth (H, W) float32 camera z [m], +inf on a miss;
     object (H, W) int16 (-1 miss); prim (H, W) int32 (-1 miss); bary (H, W, 2) float32 (u, v:
-    the hit is (1-u-v) p0 + u p1 + v p2); normal (H, W, 3) float32 world, facing the camera."""
+    the hit is (1-u-v) p0 + u p1 + v p2); normal (H, W, 3) float32 world, facing the camera;
+    albedo (H, W, 3) float32 linear, interpolated vertex colours or the texture lookup."""
 
     rgb: np.ndarray
     linear: np.ndarray
@@ -123,7 +124,7 @@ class RenderResult:
     prim: np.ndarray
     bary: np.ndarray
     normal: np.ndarray
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    albedo: np.ndarray
 
 
 def _threads() -> int:
@@ -245,14 +246,16 @@ def surface(scene: Scene, hits: dict[str, np.ndarray], origins: np.ndarray, dirs
 
 
 def shade(scene: Scene, hits: dict[str, np.ndarray], origins: np.ndarray, dirs: np.ndarray,
-          lights: list[PointLight], params: RenderParams, normals: np.ndarray | None = None) -> np.ndarray:
+          lights: list[PointLight], params: RenderParams, gbuffer: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """Linear radiance (N, 3) of each ray's hit; `params.background` where it missed.
-    If `normals` (N, 3) is given, the facing unit normals of the hits are written into it."""
+    If `gbuffer` is given, the hits' facing unit normals and albedo go into its (N, 3)
+    arrays "normal" and "albedo"."""
     out = np.empty((len(dirs), 3), np.float32)
     out[:] = np.asarray(params.background, np.float32)
     idx, p, nrm, alb, ao = surface(scene, hits, origins, dirs)
-    if normals is not None:
-        normals[idx] = nrm
+    if gbuffer is not None:
+        gbuffer["normal"][idx] = nrm
+        gbuffer["albedo"][idx] = alb
     if idx.size == 0:
         return out
     radiance = alb * (np.asarray(params.ambient, np.float32) * ao[:, None])
@@ -287,8 +290,8 @@ def _render_band(scene: Scene, view: View, y0: int, y1: int, lights: list[PointL
     # G-buffer: one ray through each pixel centre
     oc, dc = camera_rays(view, np.stack([xs + 0.5, ys + 0.5], axis=1))
     g = scene.intersect(oc, dc)
-    normal = np.zeros((n, 3), np.float32)
-    centre = shade(scene, g, oc, dc, lights if params.shading == "pixel" else [], params, normals=normal)
+    gbuf = {"normal": np.zeros((n, 3), np.float32), "albedo": np.zeros((n, 3), np.float32)}
+    centre = shade(scene, g, oc, dc, lights if params.shading == "pixel" else [], params, gbuffer=gbuf)
     # stratified samples
     rng = np.random.default_rng([params.seed, y0])
     acc = np.zeros((n, 3), np.float32)
@@ -318,7 +321,8 @@ def _render_band(scene: Scene, view: View, y0: int, y1: int, lights: list[PointL
         "object": np.where(miss, -1, g["geom"]).astype(np.int16),
         "prim": np.where(miss, -1, g["prim"]).astype(np.int32),
         "bary": np.where(miss[:, None], 0.0, np.stack([g["u"], g["v"]], axis=1)).astype(np.float32),
-        "normal": normal,
+        "normal": gbuf["normal"],
+        "albedo": gbuf["albedo"],
     }
 
 
@@ -350,6 +354,7 @@ def render(meshes: list[Mesh], lights: list[PointLight], view: View, params: Ren
         prim=cat["prim"].reshape(H, W),
         bary=cat["bary"].reshape(H, W, 2),
         normal=cat["normal"].reshape(H, W, 3),
+        albedo=cat["albedo"].reshape(H, W, 3),
     )
 
 

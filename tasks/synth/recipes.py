@@ -106,7 +106,7 @@ def dynamic_light(**overrides: object) -> SynthParams:
             {"t": 6.0, "preset": "reach_left", "yaw_deg": 10}, {"t": 9.6, "preset": "mountain", "yaw_deg": 0},
         ],
         "lights": [
-            {"position": (2.2, 0.0, 2.2), "intensity": (60.0, 56.0, 48.0), "orbit_radius": 2.2, "orbit_turns": 1.0},
+            {"position": (1.7, 0.0, 2.2), "intensity": (45.0, 42.0, 36.0), "orbit_radius": 1.7, "orbit_turns": 1.0},
             {"position": (0.0, -3.0, 2.5), "intensity": (4.0, 4.0, 5.0)},
         ],
         "ambient": 0.03,
