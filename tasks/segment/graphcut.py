@@ -1,0 +1,78 @@
+"""One frame's segmentation: minimise the energy of thesis Eq. 3.6 with a grid graph cut.
+
+E = sigma_C C + sigma_N N + sigma_G G + sigma_M M + sigma_T T. C, G, M, T are per-pixel
+(unary) energies from the learned tables; N is the pairwise cost of cutting between
+4-neighbours. The graph is built with PyMaxflow's vectorised grid calls (no Python loop
+over pixels): the source side is foreground.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.segment.features import FeatureParams, features
+from tasks.segment.priors import Priors
+
+
+class GraphCutParams(TaskParams):
+    """Weights of the five terms (the thesis gives no values; these were tuned on synthetic
+    sequences) and the feature bins, which must match the priors'."""
+
+    sigma_c: float = Field(default=1.0, ge=0)
+    sigma_n: float = Field(default=1.5, ge=0)
+    sigma_g: float = Field(default=0.5, ge=0)
+    sigma_m: float = Field(default=0.5, ge=0)
+    sigma_t: float = Field(default=1.0, ge=0)
+    potts: float = Field(
+        default=2.0, ge=0,
+        description=(
+            "a constant added to every neighbour edge (beyond the thesis' learned N): the learned "
+            "term makes high-contrast pixels cheap to cut off, so alone it keeps isolated "
+            "foreground-coloured pixels; this floor removes them"
+        ),
+    )
+    features: FeatureParams = FeatureParams()
+
+
+def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
+                   params: GraphCutParams) -> tuple[np.ndarray, np.ndarray, object]:
+    """(E_bg, E_fg) (H, W) float32 and the frame's features."""
+    ft = features(frame, params.features)
+    e = [params.sigma_c * priors.colour[a][ft.colour] + params.sigma_g * priors.grad[a][ft.grad] for a in (0, 1)]
+    if prev is not None:
+        b = prev.astype(np.int64)
+        bb = (prev2 if prev2 is not None else prev).astype(np.int64)
+        for a in (0, 1):
+            e[a] = e[a] + params.sigma_m * priors.gmag_temporal[a, b, ft.gmag] + params.sigma_t * priors.labels_temporal[a, b, bb]
+    return e[0].astype(np.float32), e[1].astype(np.float32), ft
+
+
+@task(version=1, libraries=("opencv-python-headless", "PyMaxflow"))
+def segment_frame(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
+                  params: GraphCutParams) -> np.ndarray:
+    """`frame` (H, W, 3) uint8 -> (H, W) bool foreground mask. `prev`, `prev2`: the two
+    previous frames' masks (H, W) bool, or None at the start of a chain."""
+    import maxflow
+
+    H, W = frame.shape[:2]
+    for name, m in (("prev", prev), ("prev2", prev2)):
+        if m is not None and (m.shape != (H, W) or m.dtype != bool):
+            raise InputError(f"{name} must be an (H, W) = ({H}, {W}) bool mask, got {m.shape} {m.dtype}")
+    e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params)
+    g = maxflow.Graph[float]()
+    nodes = g.add_grid_nodes((H, W))
+    right = np.zeros((H, W), np.float64)
+    right[:, :-1] = params.sigma_n * priors.pair_cut[ft.diff_right] + params.potts
+    down = np.zeros((H, W), np.float64)
+    down[:-1] = params.sigma_n * priors.pair_cut[ft.diff_down] + params.potts
+    g.add_grid_edges(nodes, weights=right, structure=np.array([[0, 0, 0], [0, 0, 1], [0, 0, 0]]), symmetric=True)
+    g.add_grid_edges(nodes, weights=down, structure=np.array([[0, 0, 0], [0, 0, 0], [0, 1, 0]]), symmetric=True)
+    # a node left on the sink (background) side cuts its source edge: that edge costs E_bg
+    base = np.minimum(e_bg, e_fg)
+    g.add_grid_tedges(nodes, (e_bg - base).astype(np.float64), (e_fg - base).astype(np.float64))
+    g.maxflow()
+    return ~g.get_grid_segments(nodes)
