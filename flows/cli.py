@@ -137,6 +137,61 @@ def augment(
         )
         for f in summary["outputs"]:
             out_console.print(f"  wrote {f}")
+        for name, why in summary["stopped"].items():
+            err.print(f"[yellow]stopped before {name}:[/] {why}", highlight=False)
+
+    _guard(go)
+
+
+edit_app = typer.Typer(help="Add or replace keyframe edits in sequences/SEQ.edits.yaml.", no_args_is_help=True)
+app.add_typer(edit_app, name="edit")
+
+
+def _parse_rect(text: str) -> tuple[int, int, int, int]:
+    try:
+        x, y, w, h = (int(v) for v in text.split(","))
+    except ValueError:
+        _fail(f"--rect must be x,y,w,h in pixels, got {text!r}", 2)
+    return x, y, w, h
+
+
+@edit_app.command("mask")
+def edit_mask(
+    seq: Annotated[str, typer.Argument(help="sequence name")],
+    frame: Annotated[int, typer.Option("--frame", min=0, help="source frame number")],
+    rect: Annotated[str | None, typer.Option("--rect", help="x,y,w,h: GrabCut inside this rectangle")] = None,
+    png: Annotated[Path | None, typer.Option("--png", help="a mask PNG (nonzero = actor) instead of GrabCut")] = None,
+    fg: Annotated[Path | None, typer.Option("--fg", help="PNG of certain-foreground scribbles")] = None,
+    bg: Annotated[Path | None, typer.Option("--bg", help="PNG of certain-background scribbles")] = None,
+    sequences: SeqDirOpt = None,
+) -> None:
+    """Set the keyframe mask of one frame; the next run recomputes only the chains it bounds.
+
+    Example: [bold]reclothe edit mask taiji --frame 0 --rect 420,60,300,640[/]  ·  [bold]reclothe edit mask taiji --frame 40 --png m40.png[/]
+    """
+
+    def go() -> None:
+        from schemas.edits import MaskKeyframe
+        from schemas.yamlio import dump_yaml
+
+        if (rect is None) == (png is None):
+            _fail("give --rect x,y,w,h (GrabCut) or --png PATH, one of them", 2)
+        sequence = seqs.load(seq, sequences)
+        rel = lambda p: os.path.relpath(p.resolve(), sequence.edits_path.parent.resolve()) if p else None  # noqa: E731
+        for p in (png, fg, bg):
+            if p is not None and not p.is_file():
+                _fail(f"{p}: no such file", 2)
+        try:
+            edit = MaskKeyframe(frame=frame, mask=rel(png), rect=_parse_rect(rect) if rect else None, fg=rel(fg), bg=rel(bg))
+        except ValueError as exc:
+            _fail(str(exc), 2)
+        edits = sequence.edits.with_edit("mask_keyframes", edit)
+        path = sequence.edits_path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".yaml.part")
+        tmp.write_text(dump_yaml(edits))
+        tmp.replace(path)  # never a half-written edits file
+        out_console.print(f"mask keyframe at frame {frame} saved in {path}")
 
     _guard(go)
 

@@ -16,7 +16,8 @@ from store import Store
 
 
 def build(ctx: Context, stages: tuple[Stage, ...]) -> list[Stage]:
-    """Run the builders in order; in plan mode stop at the first stage that cannot fan out yet."""
+    """Run the builders in order and return the stages built; stop at the first that cannot
+    go on (plan mode: it needs a node run first; any mode: it lacks user input, see ctx.blocked)."""
     built = []
     for stage in stages:
         if not stage.build(ctx):
@@ -58,9 +59,8 @@ def augment(
 ) -> tuple[Context, dict[str, Any]]:
     """Run the pipeline (up to `stage`) for `seq`; export results to `out_dir`; return a summary."""
     ctx = Context(seq=seq, store=store, runner=runner, mode="run", progress=progress)
-    stages = upto(stage)
     try:
-        build(ctx, stages)
+        stages = build(ctx, upto(stage))
         runner.run(ctx.graph, known=ctx.result, progress=progress)
     finally:
         record(ctx)
@@ -80,6 +80,7 @@ def augment(
         "task_s": round(ctx.result.task_s, 3),
         "store": store.url,
         "outputs": files,
+        "stopped": dict(ctx.blocked),
     }
     if out_dir is not None:
         (out_dir / "run.json").write_text(json.dumps(summary, indent=2))
@@ -88,8 +89,10 @@ def augment(
 
 def evaluate(seq: Sequence, store: Store, runner: Runner, *, stage: str | None, progress: Any = None) -> dict[str, float]:
     """Metrics of `stage` (or of every stage, prefixed `stage.`), computing what is missing first."""
-    ctx, _ = augment(seq, store, runner, out_dir=None, stage=stage, progress=progress)
-    stages = upto(stage)
+    ctx, summary = augment(seq, store, runner, out_dir=None, stage=stage, progress=progress)
+    stages = [s for s in upto(stage) if s.name in summary["stages"]]
+    if stage is not None and stage not in summary["stages"]:
+        raise ReclotheError(f"stage {stage!r} cannot run for {seq.name!r}: {ctx.blocked.get(stage, 'an earlier stage stopped')}")
     metrics: dict[str, float] = {}
     for s in stages:
         if s.metrics is None or (stage is not None and s.name != stage):

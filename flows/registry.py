@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, ingest, synth
+from flows.stages import Context, ingest, segment, synth
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,8 @@ STAGES: tuple[Stage, ...] = (
           ingest.build, ingest.export, ingest.metrics),
     Stage("synth", "ground truth of synthetic sequences: masks, depth, poses, albedo, lights; truth sheet",
           _built_by_ingest, synth.export, synth.metrics),
+    Stage("segment", "silhouettes: graph cut over priors learned from keyframe masks, chains restarted at keyframes",
+          segment.build, segment.export, segment.metrics),
 )
 
 

@@ -99,6 +99,9 @@ class SequenceSpec(_Model):
     intrinsics: Intrinsics | None = None
     frames: FrameRange = FrameRange()
     fps: float | None = Field(default=None, gt=0, description="overrides the container's frame rate")
+    masks: str | None = Field(
+        default=None, description="folder of ground-truth mask PNGs (nonzero = actor), one per frame in file-name order, for eval"
+    )
     edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
 
     @field_validator("edits")

@@ -32,7 +32,7 @@ def scene(cx: int, seed: int, w: int = 96, h: int = 72, speckle: float = 0.0):
 
 def test_priors_shapes_and_smoothing():
     f, m = scene(40, 0)
-    p = learn_priors([f], [m], [False], PriorParams())
+    p = learn_priors([f], [m], PriorParams())
     fp = PriorParams().features
     assert p.colour.shape == (2, fp.hue_bins * fp.sat_bins * fp.val_bins) and p.grad.shape == (2, fp.grad_bins**2)
     assert np.isfinite(p.colour).all() and (p.colour > 0).all()  # Laplace smoothing: no infinite energy
@@ -46,8 +46,8 @@ def test_priors_shapes_and_smoothing():
 def test_segments_a_moved_actor_from_one_keyframe():
     f0, m0 = scene(30, 0)
     f1, m1 = scene(60, 1)
-    pri = learn_priors([f0], [m0], [False], PriorParams())
-    got = segment_frame(f1, pri, None, None, GraphCutParams())
+    pri = learn_priors([f0], [m0], PriorParams())
+    got = segment_frame(f1, pri, GraphCutParams())
     assert got.dtype == bool and got.shape == m1.shape
     assert mask_iou(got, m1) > 0.95
 
@@ -55,22 +55,22 @@ def test_segments_a_moved_actor_from_one_keyframe():
 def test_pairwise_term_removes_speckle():
     f0, m0 = scene(30, 0)
     f1, m1 = scene(60, 1, speckle=0.02)
-    pri = learn_priors([f0], [m0], [False], PriorParams())
-    loose = segment_frame(f1, pri, None, None, GraphCutParams(sigma_n=0.0, potts=0.0))
-    tight = segment_frame(f1, pri, None, None, GraphCutParams())
+    pri = learn_priors([f0], [m0], PriorParams())
+    loose = segment_frame(f1, pri, GraphCutParams(sigma_n=0.0, potts=0.0))
+    tight = segment_frame(f1, pri, GraphCutParams())
     assert mask_iou(tight, m1) > mask_iou(loose, m1) + 0.05
     assert (tight & ~m1).sum() < (loose & ~m1).sum() / 4
 
 
 def test_temporal_terms_learned_from_consecutive_frames_favour_the_previous_labels():
     frames, masks = zip(*(scene(30 + 2 * i, i) for i in range(4)))
-    pri = learn_priors(list(frames), list(masks), [False, True, True, True], PriorParams())
+    pri = learn_priors(list(frames), list(masks), PriorParams(consecutive=(False, True, True, True)))
     assert pri.pairs == 3
     assert pri.labels_temporal[1, 1, 1] < pri.labels_temporal[0, 1, 1]
     f, m = scene(38, 9)
     params = GraphCutParams(sigma_c=0.0, sigma_g=0.0, sigma_n=0.0, sigma_m=0.0, sigma_t=1.0, potts=0.0)
     # with only the temporal label prior, the result follows the previous labels
-    got = segment_frame(f, pri, masks[-1], masks[-2], params)
+    got = segment_frame(f, pri, params, masks[-1], masks[-2])
     assert mask_iou(got, masks[-1]) == 1.0
     e_bg, e_fg, _ = unary_energies(f, pri, masks[-1], masks[-2], GraphCutParams())
     assert e_bg.shape == e_fg.shape == m.shape
@@ -79,9 +79,106 @@ def test_temporal_terms_learned_from_consecutive_frames_favour_the_previous_labe
 def test_bad_input_is_named():
     f, m = scene(30, 0)
     with pytest.raises(InputError, match="at least one segmented keyframe"):
-        learn_priors([], [], [], PriorParams())
+        learn_priors([], [], PriorParams())
     with pytest.raises(InputError, match=r"mask 0 must be \(H, W\) bool"):
-        learn_priors([f], [m[:10]], [False], PriorParams())
-    pri = learn_priors([f], [m], [False], PriorParams())
+        learn_priors([f], [m[:10]], PriorParams())
+    pri = learn_priors([f], [m], PriorParams())
     with pytest.raises(InputError, match="prev must be an"):
-        segment_frame(f, pri, m[:5], None, GraphCutParams())
+        segment_frame(f, pri, GraphCutParams(), m[:5])
+
+
+# -- the segment stage in the flow ------------------------------------------------------
+
+
+
+def tiny_seq(tmp_path, edits_yaml: str | None = None, truth: int = 0, frames: int = 12):
+    from flows import sequences
+
+    d = tmp_path / "sequences"
+    d.mkdir(exist_ok=True)
+    (d / "t.yaml").write_text(
+        "name: t\nsource: {kind: synthetic, recipe: yoga, params: "
+        f"{{frames: {frames}, fps: 1.0, width: 128, height: 72, spp: 1, truth_keyframes: {truth}}}}}\n"
+    )
+    if edits_yaml is not None:
+        (d / "t.edits.yaml").write_text(edits_yaml)
+    return sequences.load("t", d)
+
+
+def run_seq(seq, store):
+    from flows.pipeline import augment
+    from flows.run import Runner
+
+    with Runner(store, scheduler="sync") as r:
+        return augment(seq, store, r, out_dir=None)
+
+
+@pytest.mark.body
+def test_segment_stage_keyframe_edits_recompute_only_their_chains(tmp_path, store):
+    # ground-truth masks written out as the user's keyframe PNGs
+    ctx, _ = run_seq(tiny_seq(tmp_path, truth=0), store)
+    assert "segment" in ctx.blocked and "reclothe edit mask" in ctx.blocked["segment"]
+    d = tmp_path / "sequences"
+    for k in (0, 5, 10):
+        m = ctx.read(ctx.outputs["synth"]["masks"][k], np.ndarray)
+        cv2.imwrite(str(d / f"k{k}.png"), m.astype(np.uint8) * 255)
+    edits = "mask_keyframes:\n" + "".join(f"  - {{frame: {k}, mask: k{k}.png}}\n" for k in (0, 5, 10))
+    ctx, summary = run_seq(tiny_seq(tmp_path, edits), store)
+    masks = ctx.outputs["segment"]["masks"]
+    assert sorted(masks) == list(range(12))
+    truth = ctx.outputs["synth"]["masks"]
+    ious = [mask_iou(ctx.read(masks[i], np.ndarray), ctx.read(truth[i], np.ndarray)) for i in range(12) if i not in (0, 5, 10)]
+    assert np.mean(ious) > 0.75  # a ~30 px actor: accuracy itself is measured by eval on -small and full sequences
+    # edit the keyframe at 10: the chain 0..4 (bounded by 0 and 5) stays cached
+    m = cv2.imread(str(d / "k10.png"), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(d / "k10.png"), cv2.erode(m, np.ones((3, 3), np.uint8)))
+    ctx2, _ = run_seq(tiny_seq(tmp_path, edits), store)
+    ran = {n for n in ctx2.result.ran if n.startswith("segment/")}
+    assert "segment/keyframe/000010" in ran
+    assert not any(n in ran for n in ("segment/mask/000001", "segment/mask/000004", "segment/priors/000000-000005"))
+    assert {"segment/mask/000006", "segment/mask/000011"} <= ran
+
+
+@pytest.mark.body
+def test_keyframe_errors_name_the_frame(tmp_path, store):
+    d = tmp_path / "sequences"
+    d.mkdir()
+    cv2.imwrite(str(d / "small.png"), np.full((10, 10), 255, np.uint8))
+    cv2.imwrite(str(d / "empty.png"), np.zeros((72, 128), np.uint8))
+    from flows.run import NodeFailed
+
+    with pytest.raises(NodeFailed, match=r"keyframe 2: mask .*small.png is 10x10, the frame is 128x72"):
+        run_seq(tiny_seq(tmp_path, "mask_keyframes: [{frame: 2, mask: small.png}]\n", frames=4), store)
+    with pytest.raises(NodeFailed, match=r"keyframe 1: the mask is empty; give one with"):
+        run_seq(tiny_seq(tmp_path, "mask_keyframes: [{frame: 1, mask: empty.png}]\n", frames=4), store)
+    with pytest.raises(NodeFailed, match=r"keyframe 0: rect \(100, 0, 50, 10\) reaches outside the 128x72 frame"):
+        run_seq(tiny_seq(tmp_path, "mask_keyframes: [{frame: 0, rect: [100, 0, 50, 10]}]\n", frames=4), store)
+
+
+def test_grabcut_keyframe_from_a_rectangle():
+    from schemas.edits import MaskKeyframe
+    from tasks.segment.keyframes import KeyframeParams, keyframe_mask
+
+    f, m = scene(48, 3, h=96)
+    ys, xs = np.nonzero(m)
+    rect = (int(xs.min()) - 4, int(ys.min()) - 4, int(np.ptp(xs)) + 9, int(np.ptp(ys)) + 9)
+    assert min(rect) >= 0
+    got = keyframe_mask(f, MaskKeyframe(frame=0, rect=rect), KeyframeParams(frame=0))
+    assert mask_iou(got, m) > 0.9
+
+
+def test_edit_mask_cli_writes_the_edits_file(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from schemas.edits import Edits
+    from schemas.yamlio import load_yaml
+
+    tiny_seq(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["edit", "mask", "t", "--frame", "3", "--rect", "10,5,40,50"])
+    assert res.exit_code == 0, res.output
+    e = load_yaml(tmp_path / "sequences" / "t.edits.yaml", Edits)
+    assert e.mask_keyframes[0].rect == (10, 5, 40, 50)
+    res = CliRunner().invoke(app, ["edit", "mask", "t", "--frame", "3", "--rect", "10,5"])
+    assert res.exit_code == 2 and "x,y,w,h" in res.output

@@ -25,8 +25,8 @@ class GraphCutParams(TaskParams):
     sigma_c: float = Field(default=1.0, ge=0)
     sigma_n: float = Field(default=1.5, ge=0)
     sigma_g: float = Field(default=0.5, ge=0)
-    sigma_m: float = Field(default=0.5, ge=0)
-    sigma_t: float = Field(default=1.0, ge=0)
+    sigma_m: float = Field(default=0.2, ge=0)
+    sigma_t: float = Field(default=0.3, ge=0)
     potts: float = Field(
         default=2.0, ge=0,
         description=(
@@ -52,8 +52,8 @@ def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, p
 
 
 @task(version=1, libraries=("opencv-python-headless", "PyMaxflow"))
-def segment_frame(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
-                  params: GraphCutParams) -> np.ndarray:
+def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
+                  prev: np.ndarray | None = None, prev2: np.ndarray | None = None) -> np.ndarray:
     """`frame` (H, W, 3) uint8 -> (H, W) bool foreground mask. `prev`, `prev2`: the two
     previous frames' masks (H, W) bool, or None at the start of a chain."""
     import maxflow

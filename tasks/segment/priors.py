@@ -32,6 +32,9 @@ class PriorParams(TaskParams):
     features: FeatureParams = FeatureParams()
     laplace: float = Field(default=1.0, gt=0, description="pseudo-count added to every histogram bin")
     persistence: float = Field(default=0.95, gt=0.5, lt=1, description="fallback p(label unchanged) for M and T")
+    consecutive: tuple[bool, ...] = Field(
+        default=(), description="per training frame: does it directly follow the previous one (for M and T); empty: none does"
+    )
 
 
 @dataclass(frozen=True)
@@ -56,13 +59,14 @@ def _nll(counts: np.ndarray, laplace: float, axis: int = -1) -> np.ndarray:
 
 
 @task(version=1, libraries=("opencv-python-headless",))
-def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], consecutive: list[bool], params: PriorParams) -> Priors:
+def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], params: PriorParams) -> Priors:
     """Learn the tables from segmented `frames` (H, W, 3) uint8 and `masks` (H, W) bool;
-    `consecutive[i]` says frame i directly follows frame i-1 (for M and T)."""
+    `params.consecutive[i]` says frame i directly follows frame i-1 (for M and T)."""
     if not frames:
         raise InputError("learning the priors needs at least one segmented keyframe, got none")
+    consecutive = params.consecutive or (False,) * len(frames)
     if len(frames) != len(masks) or len(consecutive) != len(frames):
-        raise InputError(f"frames, masks and consecutive must have one entry each, got {len(frames)}, {len(masks)}, {len(consecutive)}")
+        raise InputError(f"frames, masks and params.consecutive must have one entry each, got {len(frames)}, {len(masks)}, {len(consecutive)}")
     fp = params.features
     C = fp.hue_bins * fp.sat_bins * fp.val_bins
     G2, G, D = fp.grad_bins**2, fp.grad_bins, fp.diff_bins**2

@@ -80,6 +80,9 @@ class SynthParams(TaskParams):
     loose_shirt: bool = False
     noise_sigma: float = Field(default=1.5, ge=0, description="sensor noise, std. dev. in 8-bit sRGB levels")
     spp: int = Field(default=4, ge=1)
+    truth_keyframes: int = Field(
+        default=20, ge=0, description="ground-truth masks handed to the segmentation as user keyframes, evenly spread (thesis: ~20)"
+    )
     bvh: str | None = Field(default=None, description="a BVH capture driving the body instead of `motion` (path relative to the spec)")
     bvh_start: int = Field(default=0, ge=0, description="first BVH frame used")
     seed: int = 0

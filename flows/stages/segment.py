@@ -1,0 +1,145 @@
+"""Segment stage: keyframe masks -> per-chain priors -> graph-cut chains restarted at keyframes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flows.graph import FileInput, Node, Out, chain_order
+from flows.stages import Context
+from schemas.errors import InputError
+from store.hashing import file_digest
+from tasks.metrics import boundary_f, mask_iou
+from tasks.segment.graphcut import GraphCutParams, segment_frame
+from tasks.segment.keyframes import HOW, KeyframeParams, ReadMaskParams, keyframe_mask, read_mask
+from tasks.segment.priors import PriorParams, learn_priors
+
+STAGE = "segment"
+
+
+def _file(path: Path, what: str) -> FileInput:
+    if not path.is_file():
+        raise InputError(f"{what} {path} does not exist")
+    return FileInput(str(path), file_digest(path))
+
+
+def truth_keyframes(indices: list[int], count: int) -> list[int]:
+    """`count` frames evenly spread over `indices`, first and last included."""
+    if count <= 0:
+        return []
+    if count >= len(indices):
+        return list(indices)
+    pick = np.linspace(0, len(indices) - 1, count).round().astype(int)
+    return sorted({indices[i] for i in pick})
+
+
+def build(ctx: Context) -> bool:
+    ing = ctx.outputs["ingest"]
+    frames: dict[int, Out] = ing["frames"]
+    indices: list[int] = ing["indices"]
+    seq = ctx.seq
+    keys: dict[int, Out] = {}
+    for edit in seq.edits.mask_keyframes:
+        if edit.frame not in frames:
+            raise InputError(f"mask keyframe at frame {edit.frame} is not a frame of {seq.name!r} (frames {indices[0]}..{indices[-1]})")
+        files = {name: _file(seq.spec.resolve(p, seq.edits_path.parent), f"keyframe {edit.frame} {name}")
+                 for name, p in (("mask", edit.mask), ("fg", edit.fg), ("bg", edit.bg)) if p is not None}
+        node = ctx.add(Node(f"segment/keyframe/{edit.frame:06d}", keyframe_mask, STAGE, inputs={"frame": frames[edit.frame]},
+                            edits={"edit": edit}, files=files, params=KeyframeParams(frame=edit.frame), frame=edit.frame))
+        keys[edit.frame] = Out(node.id)
+    synth = ctx.outputs.get("synth")
+    if synth is not None:  # ground-truth keyframes a recipe hands over as if a user had drawn them
+        for f in truth_keyframes(indices, synth["params"].truth_keyframes):
+            keys.setdefault(f, synth["masks"][f])
+    if not keys:
+        ctx.blocked[STAGE] = f"sequence {seq.name!r} has no keyframe mask to learn the segmentation from; {HOW}"
+        return False
+    order = sorted(keys)
+    priors: dict[tuple[int, ...], Out] = {}
+    masks: dict[int, Out] = dict(keys)
+    for chain in chain_order(indices, order):
+        k = chain[0]
+        # a chain learns from the keyframes around it, so editing one keyframe recomputes only
+        # the chains it bounds
+        later = [x for x in order if x > k]
+        earlier = [x for x in order if x < k]
+        nxt = later[0] if (len(chain) < 2 or chain[1] > k) and later else (earlier[-1] if earlier else None)
+        used = tuple(sorted({k} | ({nxt} if nxt is not None else set())))
+        if used not in priors:
+            consecutive = (False, *(b == a + 1 for a, b in zip(used, used[1:])))
+            node = ctx.add(Node(
+                f"segment/priors/{'-'.join(f'{u:06d}' for u in used)}", learn_priors, STAGE,
+                inputs={"frames": [frames[u] for u in used], "masks": [keys[u] for u in used]},
+                params=PriorParams(consecutive=consecutive),
+            ))
+            priors[used] = Out(node.id)
+        prev2, prev = masks[k], masks[k]
+        for f in chain[1:]:
+            node = ctx.add(Node(
+                f"segment/mask/{f:06d}", segment_frame, STAGE,
+                inputs={"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2},
+                params=GraphCutParams(), frame=f,
+            ))
+            masks[f] = Out(node.id)
+            prev2, prev = prev, masks[f]
+    truth: dict[int, Out] = {}
+    if synth is not None:
+        truth = dict(synth["masks"])
+    elif seq.spec.masks:
+        folder = seq.spec.resolve(seq.spec.masks, seq.base_dir)
+        if folder.is_dir():
+            files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".png")
+            w, h = ing["size"]
+            for i in indices:
+                if i < len(files):
+                    node = ctx.add(Node(f"segment/truth/{i:06d}", read_mask, STAGE, files={"mask": _file(files[i], "mask")},
+                                        params=ReadMaskParams(width=w, height=h, frame=i), frame=i))
+                    truth[i] = Out(node.id)
+    ctx.outputs[STAGE] = {"masks": masks, "keyframes": order, "truth": truth}
+    return True
+
+
+def export(ctx: Context, out_dir: Path) -> list[Path]:
+    """Masks as PNGs (out/SEQ/segment/masks/NNNNNN.png) and a mask overlay of sampled frames."""
+    o = ctx.outputs[STAGE]
+    d = out_dir / STAGE / "masks"
+    d.mkdir(parents=True, exist_ok=True)
+    for i, ref in o["masks"].items():
+        cv2.imwrite(str(d / f"{i:06d}.png"), ctx.read(ref, np.ndarray).astype(np.uint8) * 255)
+    return [d]
+
+
+def metrics(ctx: Context) -> dict[str, float] | None:
+    o = ctx.outputs[STAGE]
+    if not o["truth"]:
+        return None
+    frames = sorted(set(o["truth"]) & set(o["masks"]) - set(o["keyframes"]))
+    if not frames:
+        return None
+    ious, bfs, pred_change, true_change = [], [], [], []
+    prev_p = prev_t = None
+    for i in frames:
+        p, t = ctx.read(o["masks"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray)
+        ious.append(mask_iou(p, t))
+        bfs.append(boundary_f(p, t, 2.0))
+        if prev_p is not None:
+            pred_change.append(1 - mask_iou(p, prev_p))
+            true_change.append(1 - mask_iou(t, prev_t))
+        prev_p, prev_t = p, t
+    secs = []
+    for i in frames:
+        key = ctx.result.keys.get(o["masks"][i].node)
+        m = ctx.store.manifest(key) if key else None
+        if m:
+            secs.append(m.wall_s)
+    return {
+        "iou_mean": round(float(np.mean(ious)), 5),
+        "iou_min": round(float(np.min(ious)), 5),
+        "boundary_f": round(float(np.mean(bfs)), 5),
+        "flicker": round(float(np.mean(pred_change) - np.mean(true_change)) if pred_change else 0.0, 5),
+        "s_per_frame": round(float(np.mean(secs)) if secs else 0.0, 4),
+        "frames": len(frames),
+        "keyframes": len(o["keyframes"]),
+    }
