@@ -133,8 +133,32 @@ def bench_body_render() -> dict[str, float]:
     params = RenderFrameParams(frame=100, width=p.width, height=p.height, spp=4)
     render_frame(frame, rest, clothing, room, plan, params.model_copy(update={"width": 64, "height": 36}))  # warm-up
     t = time.perf_counter()
-    render_frame(frame, rest, clothing, room, plan, params)
+    shot = render_frame(frame, rest, clothing, room, plan, params)
     out["render.frame_1080p_s"] = round(time.perf_counter() - t, 3)
+    out.update(bench_segment(shot.rgb, shot.mask))
+    return out
+
+
+def bench_segment(rgb: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """One graph-cut frame (priors learned from the same frame, previous mask given) at
+    1920x1080 and 480x270, one core: segment.s_per_frame_1080p / _270p."""
+    import cv2
+
+    from tasks.segment.graphcut import GraphCutParams, segment_frame
+    from tasks.segment.priors import PriorParams, learn_priors
+
+    out: dict[str, float] = {}
+    for label, (w, h) in (("1080p", (1920, 1080)), ("270p", (480, 270))):
+        f = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        m = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        pri = learn_priors([f], [m], PriorParams())
+        segment_frame(f, pri, GraphCutParams(), m, m)
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            segment_frame(f, pri, GraphCutParams(), m, m)
+            times.append(time.perf_counter() - t)
+        out[f"segment.s_per_frame_{label}"] = round(min(times), 4)
     return out
 
 

@@ -5,3 +5,4 @@ source:
   path: ../../shared/data/real/davis_dance_twirl/frames
   pattern: "*.jpg"
 fps: 24
+masks: ../../shared/data/real/davis_dance_twirl/masks

@@ -8,6 +8,7 @@ over pixels): the source side is foreground.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -35,7 +36,29 @@ class GraphCutParams(TaskParams):
             "foreground-coloured pixels; this floor removes them"
         ),
     )
+    roi_margin: float = Field(
+        default=0.15, ge=0,
+        description=(
+            "soft region of interest around the previous mask: foreground farther than this "
+            "fraction of the previous mask's height from it costs sigma_roi per margin (0: off)"
+        ),
+    )
+    sigma_roi: float = Field(default=4.0, ge=0)
+    keep_connected: bool = Field(
+        default=True, description="keep only the foreground regions that overlap the previous mask (the actor moves, it does not jump)"
+    )
     features: FeatureParams = FeatureParams()
+
+
+def roi_energy(prev: np.ndarray, margin_frac: float) -> np.ndarray:
+    """(H, W) float32: 0 within the margin around `prev`'s foreground, growing linearly beyond
+    (in units of the margin); the actor moves a limited distance between frames."""
+    ys = np.nonzero(prev.any(axis=1))[0]
+    if ys.size == 0 or margin_frac <= 0:
+        return np.zeros(prev.shape, np.float32)
+    margin = max(2.0, margin_frac * float(ys[-1] - ys[0] + 1))
+    dist = cv2.distanceTransform((~prev).astype(np.uint8), cv2.DIST_L2, 5)
+    return np.maximum(0.0, dist / margin - 1.0).astype(np.float32)
 
 
 def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
@@ -48,6 +71,8 @@ def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, p
         bb = (prev2 if prev2 is not None else prev).astype(np.int64)
         for a in (0, 1):
             e[a] = e[a] + params.sigma_m * priors.gmag_temporal[a, b, ft.gmag] + params.sigma_t * priors.labels_temporal[a, b, bb]
+        if params.sigma_roi > 0 and params.roi_margin > 0:
+            e[1] = e[1] + params.sigma_roi * roi_energy(prev, params.roi_margin)
     return e[0].astype(np.float32), e[1].astype(np.float32), ft
 
 
@@ -75,4 +100,11 @@ def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
     base = np.minimum(e_bg, e_fg)
     g.add_grid_tedges(nodes, (e_bg - base).astype(np.float64), (e_fg - base).astype(np.float64))
     g.maxflow()
-    return ~g.get_grid_segments(nodes)
+    fg = ~g.get_grid_segments(nodes)
+    if params.keep_connected and prev is not None and prev.any() and fg.any():
+        n, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+        touching = np.unique(labels[prev & fg])
+        touching = touching[touching > 0]
+        if touching.size:
+            fg = np.isin(labels, touching)
+    return fg
