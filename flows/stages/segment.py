@@ -61,12 +61,11 @@ def build(ctx: Context) -> bool:
     masks: dict[int, Out] = dict(keys)
     for chain in chain_order(indices, order):
         k = chain[0]
-        # a chain learns from the keyframes around it, so editing one keyframe recomputes only
-        # the chains it bounds
+        # a chain learns from the keyframes that bound it (its start, and the next keyframe for
+        # a forward chain), so editing one keyframe recomputes only the chains it bounds
+        forward = len(chain) < 2 or chain[1] > k
         later = [x for x in order if x > k]
-        earlier = [x for x in order if x < k]
-        nxt = later[0] if (len(chain) < 2 or chain[1] > k) and later else (earlier[-1] if earlier else None)
-        used = tuple(sorted({k} | ({nxt} if nxt is not None else set())))
+        used = (k, later[0]) if forward and later else (k,)
         if used not in priors:
             consecutive = (False, *(b == a + 1 for a, b in zip(used, used[1:])))
             node = ctx.add(Node(
