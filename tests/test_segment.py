@@ -182,3 +182,11 @@ def test_edit_mask_cli_writes_the_edits_file(tmp_path, monkeypatch):
     assert e.mask_keyframes[0].rect == (10, 5, 40, 50)
     res = CliRunner().invoke(app, ["edit", "mask", "t", "--frame", "3", "--rect", "10,5"])
     assert res.exit_code == 2 and "x,y,w,h" in res.output
+
+
+@pytest.mark.body
+def test_truth_keyframe_count_does_not_re_render(tmp_path, store):
+    ctx, _ = run_seq(tiny_seq(tmp_path, truth=3, frames=6), store)
+    ctx2, _ = run_seq(tiny_seq(tmp_path, truth=2, frames=6), store)
+    assert not any(n.startswith("synth/") for n in ctx2.result.ran)
+    assert any(n.startswith("segment/") for n in ctx2.result.ran)

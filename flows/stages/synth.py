@@ -59,6 +59,9 @@ def recipe_params(ctx: Context, src: SyntheticSource) -> SynthParams:
 def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
     """Add the synthetic sequence's nodes; returns what ingest needs to finish (frames, camera...)."""
     p = recipe_params(ctx, src)
+    # how many truth masks the segmentation gets changes nothing rendered: keep it out of the
+    # rendering nodes' keys
+    render_p = p.model_copy(update={"truth_keyframes": SynthParams.model_fields["truth_keyframes"].default})
     indices = ctx.seq.spec.frames.indices(p.frames)
     if not indices:
         raise ReclotheError(f"sequence {ctx.seq.name!r}: frames {ctx.seq.spec.frames} select nothing of {p.frames}")
@@ -73,9 +76,9 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
             files={"bvh": FileInput(str(path), file_digest(path))},
             params=MocapParams(fps=p.fps, start=p.bvh_start, frames=p.frames),
         ))
-        plan = ctx.add(Node("synth/plan", plan_from_motion, STAGE, inputs={"motion": Out(motion.id)}, params=p))
+        plan = ctx.add(Node("synth/plan", plan_from_motion, STAGE, inputs={"motion": Out(motion.id)}, params=render_p))
     else:
-        plan = ctx.add(Node("synth/plan", plan_sequence, STAGE, params=p))
+        plan = ctx.add(Node("synth/plan", plan_sequence, STAGE, params=render_p))
     clothing = ctx.add(Node(
         "synth/clothing", dress_rest, STAGE, inputs={"rest": Out(rest.id)},
         params=ClothingParams(loose_shirt=p.loose_shirt, seed=p.seed),
