@@ -59,26 +59,25 @@ class Shape(BaseModel):
     @field_validator("macro")
     @classmethod
     def _macro(cls, v: dict[str, float]) -> dict[str, float]:
-        for k, x in v.items():
-            if k not in PHENOTYPES:
-                raise ValueError(f"unknown phenotype {k!r}; valid: {', '.join(PHENOTYPES)}")
-            if not PHENOTYPE_RANGE[0] <= x <= PHENOTYPE_RANGE[1]:
-                raise ValueError(f"phenotype {k}={x} is outside anny's range [0, 1]")
-        return dict(sorted(v.items()))
+        return _checked(v, PHENOTYPES, PHENOTYPE_RANGE, "phenotype", "outside anny's range")
 
     @field_validator("micro")
     @classmethod
     def _micro(cls, v: dict[str, float]) -> dict[str, float]:
-        for k, x in v.items():
-            if k not in MICRO_CHANGES:
-                raise ValueError(f"unknown local change {k!r}; valid: {', '.join(MICRO_CHANGES)}")
-            if not LOCAL_CHANGE_RANGE[0] <= x <= LOCAL_CHANGE_RANGE[1]:
-                raise ValueError(f"local change {k}={x} is outside [-1, 1]")
-        return dict(sorted(v.items()))
+        return _checked(v, MICRO_CHANGES, LOCAL_CHANGE_RANGE, "local change", "outside")
 
     def macro_vector(self) -> np.ndarray:
         return np.asarray([self.macro.get(k, 0.5) for k in PHENOTYPES], dtype=np.float32)
 
+
+def _checked(v: dict[str, float], valid: tuple[str, ...], bounds: tuple[float, float], what: str, outside: str) -> dict[str, float]:
+    lo, hi = bounds
+    for k, x in v.items():
+        if k not in valid:
+            raise ValueError(f"unknown {what} {k!r}; valid: {', '.join(valid)}")
+        if not lo <= x <= hi:
+            raise ValueError(f"{what} {k}={x} is {outside} [{lo:g}, {hi:g}]")
+    return dict(sorted(v.items()))
 
 
 @dataclass(frozen=True)
