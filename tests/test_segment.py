@@ -190,3 +190,12 @@ def test_truth_keyframe_count_does_not_re_render(tmp_path, store):
     ctx2, _ = run_seq(tiny_seq(tmp_path, truth=2, frames=6), store)
     assert not any(n.startswith("synth/") for n in ctx2.result.ran)
     assert any(n.startswith("segment/") for n in ctx2.result.ran)
+
+
+def test_background_band_learns_the_surroundings_of_the_actor():
+    f, m = scene(40, 0)
+    far = learn_priors([f], [m], PriorParams(bg_band=0.0))
+    near = learn_priors([f], [m], PriorParams(bg_band=0.3))
+    # the band sees fewer background pixels, so its background table is less peaked
+    assert not np.allclose(far.colour[0], near.colour[0])
+    np.testing.assert_array_equal(far.colour[1], near.colour[1])  # the foreground table is the same

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -32,6 +33,13 @@ class PriorParams(TaskParams):
     features: FeatureParams = FeatureParams()
     laplace: float = Field(default=1.0, gt=0, description="pseudo-count added to every histogram bin")
     persistence: float = Field(default=0.95, gt=0.5, lt=1, description="fallback p(label unchanged) for M and T")
+    bg_band: float = Field(
+        default=0.3, ge=0,
+        description=(
+            "learn the background colour and gradient tables only within this fraction of the "
+            "mask's height around the mask (0: the whole frame); the pixels near the actor are the ones a cut must tell apart"
+        ),
+    )
     consecutive: tuple[bool, ...] = Field(
         default=(), description="per training frame: does it directly follow the previous one (for M and T); empty: none does"
     )
@@ -82,8 +90,13 @@ def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], params: Prio
         ft = features(f, fp)
         feats.append(ft)
         lab = m.astype(np.int64)
+        near = np.ones_like(m)
+        if params.bg_band > 0 and m.any():
+            ys = np.nonzero(m.any(axis=1))[0]
+            band = max(2.0, params.bg_band * float(ys[-1] - ys[0] + 1))
+            near = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5) <= band
         for a in (0, 1):
-            sel = lab == a
+            sel = (lab == a) & (near if a == 0 else True)
             colour[a] += np.bincount(ft.colour[sel], minlength=C)
             grad[a] += np.bincount(ft.grad[sel], minlength=G2)
         for d, same in ((ft.diff_right, lab[:, 1:] == lab[:, :-1]), (ft.diff_down, lab[1:] == lab[:-1])):
