@@ -199,3 +199,26 @@ def test_background_band_learns_the_surroundings_of_the_actor():
     # the band sees fewer background pixels, so its background table is less peaked
     assert not np.allclose(far.colour[0], near.colour[0])
     np.testing.assert_array_equal(far.colour[1], near.colour[1])  # the foreground table is the same
+
+
+@pytest.mark.body
+def test_eval_measures_the_grabcut_baseline_on_the_same_frames(tmp_path, store):
+    from flows.pipeline import evaluate
+    from flows.run import Runner
+
+    seq = tiny_seq(tmp_path, truth=3, frames=6)
+    ctx, _ = run_seq(seq, store)
+    assert not any(n.startswith("segment/grabcut/") for n in ctx.graph.nodes)  # augment does not pay for it
+    with Runner(store, scheduler="sync") as r:
+        m = evaluate(seq, store, r, stage="segment")
+    assert {"iou_mean", "iou_min", "boundary_f", "flicker", "s_per_frame", "grabcut_iou_mean"} <= set(m)
+    assert 0 < m["grabcut_iou_mean"] <= 1 and m["frames"] == 3
+
+
+def test_grabcut_propagation_follows_a_moving_actor():
+    from tasks.segment.baseline import GrabCutParams, grabcut_propagate
+
+    f0, m0 = scene(40, 0, h=96)
+    f1, m1 = scene(44, 1, h=96)
+    got = grabcut_propagate(f1, m0, GrabCutParams())
+    assert mask_iou(got, m1) > 0.85

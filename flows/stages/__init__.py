@@ -30,6 +30,8 @@ class Context:
     outputs: dict[str, Any] = field(default_factory=dict)
     blocked: dict[str, str] = field(default_factory=dict)
     progress: Any = None
+    #: True under `reclothe eval`: stages may add nodes only evaluation needs (baselines)
+    evaluating: bool = False
 
     def add(self, node: Node) -> Node:
         return self.graph.add(node)

@@ -12,6 +12,7 @@ from flows.stages import Context
 from schemas.errors import InputError
 from store.hashing import file_digest
 from tasks.metrics import boundary_f, mask_iou
+from tasks.segment.baseline import GrabCutParams, grabcut_propagate
 from tasks.segment.graphcut import GraphCutParams, segment_frame
 from tasks.segment.keyframes import HOW, KeyframeParams, ReadMaskParams, keyframe_mask, read_mask
 from tasks.segment.priors import PriorParams, learn_priors
@@ -96,7 +97,15 @@ def build(ctx: Context) -> bool:
                     node = ctx.add(Node(f"segment/truth/{i:06d}", read_mask, STAGE, files={"mask": _file(files[i], "mask")},
                                         params=ReadMaskParams(width=w, height=h, frame=i), frame=i))
                     truth[i] = Out(node.id)
-    ctx.outputs[STAGE] = {"masks": masks, "keyframes": order, "truth": truth}
+    baseline: dict[int, Out] = {}
+    if ctx.evaluating and truth:  # the standard tool on the same frames, from the same keyframes
+        for chain in chain_order(indices, order):
+            prev = keys[chain[0]]
+            for f in chain[1:]:
+                node = ctx.add(Node(f"segment/grabcut/{f:06d}", grabcut_propagate, STAGE,
+                                    inputs={"frame": frames[f], "prev": prev}, params=GrabCutParams(), frame=f))
+                baseline[f] = prev = Out(node.id)
+    ctx.outputs[STAGE] = {"masks": masks, "keyframes": order, "truth": truth, "baseline": baseline}
     return True
 
 
@@ -133,7 +142,13 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         m = ctx.store.manifest(key) if key else None
         if m:
             secs.append(m.wall_s)
-    return {
+    out: dict[str, float] = {}
+    if o.get("baseline"):
+        b_iou = [mask_iou(ctx.read(o["baseline"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray)) for i in frames if i in o["baseline"]]
+        b_bf = [boundary_f(ctx.read(o["baseline"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray), 2.0) for i in frames if i in o["baseline"]]
+        out = {"grabcut_iou_mean": round(float(np.mean(b_iou)), 5), "grabcut_iou_min": round(float(np.min(b_iou)), 5),
+               "grabcut_boundary_f": round(float(np.mean(b_bf)), 5)}
+    return out | {
         "iou_mean": round(float(np.mean(ious)), 5),
         "iou_min": round(float(np.min(ious)), 5),
         "boundary_f": round(float(np.mean(bfs)), 5),
