@@ -50,6 +50,8 @@ SchedOpt = Annotated[str, typer.Option(
 WorkersOpt = Annotated[int | None, typer.Option("--workers", min=1, help="local worker processes (default: CPU count)")]
 VideoOpt = Annotated[Path | None, typer.Option("--video", help="any video file OpenCV/FFmpeg reads, or a folder of frames")]
 SeqDirOpt = Annotated[Path | None, typer.Option("--sequences", envvar="RECLOTHE_SEQUENCES", help="folder of sequence specs")]
+SeqArg = Annotated[str | None, typer.Argument(help="sequence name: sequences/SEQ.yaml")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")]
 StageOpt = Annotated[str | None, typer.Option("--stage", help=f"stop after this stage: {', '.join(stage_names())}")]
 
 
@@ -102,7 +104,7 @@ def _runner(store: Store, scheduler: str, workers: int | None, quiet: bool) -> R
 
 @app.command()
 def augment(
-    seq: Annotated[str | None, typer.Argument(help="sequence name: sequences/SEQ.yaml")] = None,
+    seq: SeqArg = None,
     video: VideoOpt = None,
     stage: StageOpt = None,
     store: StoreOpt = DEFAULT_STORE,
@@ -110,7 +112,7 @@ def augment(
     scheduler: SchedOpt = "processes",
     workers: WorkersOpt = None,
     sequences: SeqDirOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run the pipeline on a sequence; results go to OUT/SEQ/, intermediate arrays to the store.
 
@@ -198,14 +200,14 @@ def edit_mask(
 
 @app.command()
 def preview(
-    seq: Annotated[str | None, typer.Argument(help="sequence name: sequences/SEQ.yaml")] = None,
+    seq: SeqArg = None,
     video: VideoOpt = None,
     store: StoreOpt = DEFAULT_STORE,
     out: OutOpt = Path(DEFAULT_OUT),
     scheduler: SchedOpt = "processes",
     workers: WorkersOpt = None,
     sequences: SeqDirOpt = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+    quiet: QuietOpt = False,
 ) -> None:
     """Decode (or render) a sequence and write OUT/SEQ/source.mp4 and its contact sheets, nothing more.
 

@@ -144,8 +144,9 @@ def metrics(ctx: Context) -> dict[str, float] | None:
             secs.append(m.wall_s)
     out: dict[str, float] = {}
     if o.get("baseline"):
-        b_iou = [mask_iou(ctx.read(o["baseline"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray)) for i in frames if i in o["baseline"]]
-        b_bf = [boundary_f(ctx.read(o["baseline"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray), 2.0) for i in frames if i in o["baseline"]]
+        pairs = [(ctx.read(o["baseline"][i], np.ndarray), ctx.read(o["truth"][i], np.ndarray)) for i in frames if i in o["baseline"]]
+        b_iou = [mask_iou(b, t) for b, t in pairs]
+        b_bf = [boundary_f(b, t, 2.0) for b, t in pairs]
         out = {"grabcut_iou_mean": round(float(np.mean(b_iou)), 5), "grabcut_iou_min": round(float(np.min(b_iou)), 5),
                "grabcut_boundary_f": round(float(np.mean(b_bf)), 5)}
     return out | {
