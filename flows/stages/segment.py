@@ -58,6 +58,11 @@ def build(ctx: Context) -> bool:
         ctx.blocked[STAGE] = f"sequence {seq.name!r} has no keyframe mask to learn the segmentation from; {HOW}"
         return False
     order = sorted(keys)
+    present = set(indices)
+
+    def neighbour(k: int) -> int | None:  # the frame the residual-motion table learns against
+        return k + 1 if k + 1 in present else (k - 1 if k - 1 in present else None)
+
     priors: dict[tuple[int, ...], Out] = {}
     masks: dict[int, Out] = dict(keys)
     for chain in chain_order(indices, order):
@@ -69,17 +74,21 @@ def build(ctx: Context) -> bool:
         used = (k, later[0]) if forward and later else (k,)
         if used not in priors:
             consecutive = (False, *(b == a + 1 for a, b in zip(used, used[1:])))
+            inputs = {"frames": [frames[u] for u in used], "masks": [keys[u] for u in used]}
+            near = [neighbour(u) for u in used]
+            if all(n is not None for n in near):
+                inputs["neighbours"] = [frames[n] for n in near]
             node = ctx.add(Node(
                 f"segment/priors/{'-'.join(f'{u:06d}' for u in used)}", learn_priors, STAGE,
-                inputs={"frames": [frames[u] for u in used], "masks": [keys[u] for u in used]},
-                params=PriorParams(consecutive=consecutive),
+                inputs=inputs, params=PriorParams(consecutive=consecutive),
             ))
             priors[used] = Out(node.id)
         prev2, prev = masks[k], masks[k]
-        for f in chain[1:]:
+        for before, f in zip(chain, chain[1:]):
             node = ctx.add(Node(
                 f"segment/mask/{f:06d}", segment_frame, STAGE,
-                inputs={"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2},
+                inputs={"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2,
+                        "prev_frame": frames[before]},
                 params=GraphCutParams(), frame=f,
             ))
             masks[f] = Out(node.id)

@@ -1,8 +1,10 @@
 """One frame's segmentation: minimise the energy of thesis Eq. 3.6 with a grid graph cut.
 
-E = sigma_C C + sigma_N N + sigma_G G + sigma_M M + sigma_T T. C, G, M, T are per-pixel
-(unary) energies from the learned tables; N is the pairwise cost of cutting between
-4-neighbours. The graph is built with PyMaxflow's vectorised grid calls (no Python loop
+E = sigma_C C + sigma_N N + sigma_G G + sigma_M M + sigma_T T (+ sigma_R R). C, G, M, T
+are per-pixel (unary) energies from the learned tables; N is the pairwise cost of cutting
+between 4-neighbours. Given the previous frame's image, the previous masks are first carried
+along the optical flow to where the actor is now, and R, the residual-motion table, adds the
+pixel's departure from the camera's motion (motion.py) — for hand-held footage. The graph is built with PyMaxflow's vectorised grid calls (no Python loop
 over pixels): the source side is foreground.
 """
 
@@ -16,6 +18,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.segment.features import FeatureParams, features
+from tasks.segment.motion import MotionParams, frame_motion, residual_bins, warp_mask
 from tasks.segment.priors import Priors
 
 
@@ -28,6 +31,7 @@ class GraphCutParams(TaskParams):
     sigma_g: float = Field(default=0.5, ge=0)
     sigma_m: float = Field(default=0.2, ge=0)
     sigma_t: float = Field(default=0.3, ge=0)
+    sigma_r: float = Field(default=0.5, ge=0, description="weight of the residual-motion table R (used when the previous frame is given)")
     potts: float = Field(
         default=2.0, ge=0,
         description=(
@@ -48,6 +52,7 @@ class GraphCutParams(TaskParams):
         default=True, description="keep only the foreground regions that overlap the previous mask (the actor moves, it does not jump)"
     )
     features: FeatureParams = FeatureParams()
+    motion: MotionParams = MotionParams()
 
 
 def roi_energy(prev: np.ndarray, margin_frac: float) -> np.ndarray:
@@ -62,10 +67,17 @@ def roi_energy(prev: np.ndarray, margin_frac: float) -> np.ndarray:
 
 
 def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
-                   params: GraphCutParams) -> tuple[np.ndarray, np.ndarray, object]:
-    """(E_bg, E_fg) (H, W) float32 and the frame's features."""
+                   params: GraphCutParams, residual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, object]:
+    """(E_bg, E_fg) (H, W) float32 and the frame's features; `prev`, `prev2` already carried
+    to the current frame; `residual` (H, W) px of motion.frame_motion, or None."""
     ft = features(frame, params.features)
     e = [params.sigma_c * priors.colour[a][ft.colour] + params.sigma_g * priors.grad[a][ft.grad] for a in (0, 1)]
+    if residual is not None and params.sigma_r > 0:
+        if priors.motion.shape != (2, params.motion.bins):
+            raise InputError(f"priors.motion has shape {priors.motion.shape}, the params ask for (2, {params.motion.bins}) bins")
+        rb = residual_bins(residual, params.motion)
+        for a in (0, 1):
+            e[a] = e[a] + params.sigma_r * priors.motion[a][rb]
     if prev is not None:
         b = prev.astype(np.int64)
         bb = (prev2 if prev2 is not None else prev).astype(np.int64)
@@ -76,18 +88,31 @@ def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, p
     return e[0].astype(np.float32), e[1].astype(np.float32), ft
 
 
-@task(version=1, libraries=("opencv-python-headless", "PyMaxflow"))
+@task(version=2, libraries=("opencv-python-headless", "PyMaxflow"))
 def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
-                  prev: np.ndarray | None = None, prev2: np.ndarray | None = None) -> np.ndarray:
+                  prev: np.ndarray | None = None, prev2: np.ndarray | None = None,
+                  prev_frame: np.ndarray | None = None) -> np.ndarray:
     """`frame` (H, W, 3) uint8 -> (H, W) bool foreground mask. `prev`, `prev2`: the two
-    previous frames' masks (H, W) bool, or None at the start of a chain."""
+    previous frames' masks (H, W) bool, or None at the start of a chain; `prev_frame`: the
+    previous frame's image (H, W, 3) uint8 (in chain order), or None for a fixed camera and
+    no motion term."""
     import maxflow
 
     H, W = frame.shape[:2]
     for name, m in (("prev", prev), ("prev2", prev2)):
         if m is not None and (m.shape != (H, W) or m.dtype != bool):
             raise InputError(f"{name} must be an (H, W) = ({H}, {W}) bool mask, got {m.shape} {m.dtype}")
-    e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params)
+    residual = None
+    if prev_frame is not None:
+        if prev_frame.shape != frame.shape:
+            raise InputError(f"prev_frame must have the frame's shape {frame.shape}, got {prev_frame.shape}")
+        mo = frame_motion(frame, prev_frame, prev, params.motion)
+        residual = mo.residual
+        # the labels a pixel had a frame ago are those where it came from; prev2 is carried
+        # by the same flow (one frame's motion of misalignment left, within the smoothing)
+        prev = warp_mask(prev, mo.flow) if prev is not None else None
+        prev2 = warp_mask(prev2, mo.flow) if prev2 is not None else None
+    e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params, residual)
     g = maxflow.Graph[float]()
     nodes = g.add_grid_nodes((H, W))
     right = np.zeros((H, W), np.float64)
