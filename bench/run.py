@@ -12,7 +12,8 @@ engine.*: a graph of FRAMES x 15 trivial per-frame tasks (a chain of 15 per fram
 - engine.overhead_frac: (wall - ideal) / ideal for OVERHEAD_FRAMES x 15 tasks of 50 ms on
   2 local worker processes, ideal = sum of the tasks' own times / 2; worker start-up is
   reported apart as engine.cluster_start_s.
-body.*, render.*: see bench_body_render; synth.*: see bench_synth.
+body.*, render.*: see bench_body_render; synth.*: see bench_synth; segment.*: see
+bench_segment and bench_segment_sequence.
 """
 
 from __future__ import annotations
@@ -140,25 +141,71 @@ def bench_body_render() -> dict[str, float]:
 
 
 def bench_segment(rgb: np.ndarray, mask: np.ndarray) -> dict[str, float]:
-    """One graph-cut frame (priors learned from the same frame, previous mask given) at
-    1920x1080 and 480x270, one core: segment.s_per_frame_1080p / _270p."""
+    """One graph-cut frame (priors learned from the same frame, previous mask and a previous
+    frame panned by 4 px given) at 1920x1080 and 480x270, on one core (OpenCV limited to one
+    thread): segment.s_per_frame_1080p / _270p."""
     import cv2
 
     from tasks.segment.graphcut import GraphCutParams, segment_frame
     from tasks.segment.priors import PriorParams, learn_priors
 
     out: dict[str, float] = {}
-    for label, (w, h) in (("1080p", (1920, 1080)), ("270p", (480, 270))):
-        f = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        m = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-        pri = learn_priors([f], [m], PriorParams())
-        segment_frame(f, pri, GraphCutParams(), m, m)
-        times = []
-        for _ in range(3):
-            t = time.perf_counter()
-            segment_frame(f, pri, GraphCutParams(), m, m)
-            times.append(time.perf_counter() - t)
-        out[f"segment.s_per_frame_{label}"] = round(min(times), 4)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for label, (w, h) in (("1080p", (1920, 1080)), ("270p", (480, 270))):
+            f = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            m = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+            before = np.roll(f, 4, axis=1)
+            pri = learn_priors([f], [m], PriorParams(), [before])
+            segment_frame(f, pri, GraphCutParams(), m, m, before)
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                segment_frame(f, pri, GraphCutParams(), m, m, before)
+                times.append(time.perf_counter() - t)
+            out[f"segment.s_per_frame_{label}"] = round(min(times), 4)
+    finally:
+        cv2.setNumThreads(threads)
+    return out
+
+
+def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, float]:
+    """The segment stage of a whole sequence (its frames already rendered or decoded) on 1
+    local worker, then again on 2: segment.<name>_1worker_s, _2workers_s, speedup_2workers.
+    The stage's refs are dropped between runs so both compute every segment node; the
+    sequence's earlier stages come from `store_root` (kept, so a re-run skips rendering) or
+    are computed first in a temporary store."""
+    from flows import sequences
+    from flows.pipeline import augment
+
+    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
+    key = name.replace("-", "_")
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(store_root or Path(tmp) / "store")
+        store.check_writable()
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="processes", workers=2) as r:
+            ctx, _ = augment(seq, store, r, out_dir=None, stage="synth" if seq.spec.source.kind == "synthetic" else "ingest")
+        print(f"  {name} earlier stages ready: {time.perf_counter() - t0:.1f} s", flush=True)
+        for workers, label in ((1, "1worker"), (2, "2workers")):
+            with Runner(store, scheduler="processes", workers=workers) as r:
+                r.executor()  # worker start-up is not the stage's time
+                for _ in range(2):  # a second time if the stage was cached from an earlier run
+                    t0 = time.perf_counter()
+                    ctx, _ = augment(seq, store, r, out_dir=None, stage="segment")
+                    wall = time.perf_counter() - t0
+                    seg = [n.id for n in ctx.graph.nodes.values() if n.stage == "segment"]
+                    ran = set(ctx.result.ran)
+                    fresh = sum(1 for nid in seg if nid in ran)
+                    for nid in seg:  # the next run computes the stage again
+                        store.forget(ctx.result.keys[nid])
+                    if fresh == len(seg):
+                        break
+                out[f"segment.{key}_{label}_s"] = round(wall, 2)
+            print(f"  {name} segment on {workers} worker(s): {out[f'segment.{key}_{label}_s']} s", flush=True)
+        out[f"segment.{key}_speedup_2workers"] = round(out[f"segment.{key}_1worker_s"] / out[f"segment.{key}_2workers_s"], 3)
     return out
 
 
@@ -199,7 +246,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth", help="comma-separated: engine, body (body + render), synth")
+    ap.add_argument("--only", default="engine,body,synth,segment",
+                    help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole sequence)")
+    ap.add_argument("--store", type=Path, default=None,
+                    help="store for the whole-sequence segment bench (kept; default: a temporary one, rendering first)")
     a = ap.parse_args()
     only = set(a.only.split(","))
     frames, overhead_frames = (30, 4) if a.quick else (300, 40)
@@ -211,6 +261,8 @@ def main() -> None:
     if "synth" in only:
         small = ["yoga-small", "dynamic_light-small", "walk-small"]
         results.update(bench_synth(small if a.quick else [*small, "yoga"], a.workers))
+    if "segment" in only:
+        results.update(bench_segment_sequence("yoga-small" if a.quick else "yoga", a.store))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

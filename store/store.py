@@ -224,6 +224,15 @@ class Store:
         self._write_atomic(self._ref_path(manifest.key), json.dumps(doc, sort_keys=True).encode())
         return Ref(key=manifest.key, outputs=doc["outputs"])
 
+    def forget(self, key: str) -> bool:
+        """Drop the ref of `key` so the node runs again next time (its content stays until
+        `gc`); True if there was one. Used to re-time a computation without losing its inputs."""
+        path = self._ref_path(key)
+        if not self._exists(path):
+            return False
+        self._rmtree(path)
+        return True
+
     def iter_keys(self) -> Iterator[str]:
         for shard in self._listdir(self._p("refs")):
             for name in self._listdir(self._p("refs", shard)):

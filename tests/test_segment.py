@@ -132,6 +132,13 @@ def test_segment_stage_keyframe_edits_recompute_only_their_chains(tmp_path, stor
     # edit the keyframe at 10: the chain 0..4 (bounded by 0 and 5) stays cached
     m = cv2.imread(str(d / "k10.png"), cv2.IMREAD_GRAYSCALE)
     cv2.imwrite(str(d / "k10.png"), cv2.erode(m, np.ones((3, 3), np.uint8)))
+    from flows.status import plan
+
+    # `reclothe status` shows it before anything runs: only the chain from 10 on is out of date
+    _, statuses = plan(tiny_seq(tmp_path, edits), store)
+    fresh = {s.id for s in statuses if s.stage == "segment" and s.state != "cached"}
+    assert fresh == {"segment/keyframe/000010", "segment/priors/000005-000010", "segment/priors/000010",
+                     *(f"segment/mask/{i:06d}" for i in (6, 7, 8, 9, 11))}
     ctx2, _ = run_seq(tiny_seq(tmp_path, edits), store)
     ran = {n for n in ctx2.result.ran if n.startswith("segment/")}
     assert "segment/keyframe/000010" in ran
@@ -222,3 +229,86 @@ def test_grabcut_propagation_follows_a_moving_actor():
     f1, m1 = scene(44, 1, h=96)
     got = grabcut_propagate(f1, m0, GrabCutParams())
     assert mask_iou(got, m1) > 0.85
+
+
+# -- motion: a panning camera, an actor moving across it -------------------------------
+
+
+def panned(t: int, w: int = 120, h: int = 80, actor_speed: int = 5, pan: int = 3, distractor: bool = True):
+    """Frame t of a camera panning `pan` px/frame over a textured world in which a red
+    disc (the actor) walks `actor_speed` px/frame, and a second red disc of the same colour
+    stands still in the world (a spectator) whom the actor reaches by frame 4."""
+    rng = np.random.default_rng(7)
+    world = cv2.GaussianBlur(rng.integers(40, 220, (h, w + 200, 3)).astype(np.uint8), (0, 0), 2.0)
+    x0 = 60 + pan * t
+    img = world[:, x0 : x0 + w].copy()
+    mask = np.zeros((h, w), np.uint8)
+    cv2.circle(mask, (30 + actor_speed * t, h // 2), 12, 1, -1)
+    spot = np.zeros((h, w), np.uint8)
+    if distractor:
+        cv2.circle(spot, (85 - pan * t, h // 2 + 16), 12, 1, -1)
+    red = np.array([210, 40, 40], np.uint8)
+    noise = np.random.default_rng(t).normal(0, 4, (h, w, 3))
+    img = np.clip(np.where((mask | spot)[..., None] > 0, red, img) + noise, 0, 255).astype(np.uint8)
+    return img, mask.astype(bool)
+
+
+def test_frame_motion_finds_the_camera_pan_and_the_moving_actor():
+    from tasks.segment.motion import MotionParams, frame_motion, warp_mask
+
+    f0, m0 = panned(0, distractor=False)
+    f1, m1 = panned(1, distractor=False)
+    mo = frame_motion(f1, f0, m0, MotionParams())
+    # the camera panned 3 px right: a background pixel was 3 px further left a frame ago... in
+    # image terms the world moved left, so a pixel now came from x + 3
+    assert mo.homography[0, 2] == pytest.approx(3.0, abs=0.5)
+    assert abs(mo.homography[1, 2]) < 0.5
+    inner = cv2.erode(m1.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    far = ~(cv2.dilate(m1.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0)
+    assert np.median(mo.residual[far]) < 0.5
+    assert np.median(mo.residual[inner]) > 4.0  # the actor moved 5 px against a 3 px pan: ~8 px
+    # carried along the flow, the previous mask lands on the actor's new place
+    assert mask_iou(warp_mask(m0, mo.flow), m1) > mask_iou(m0, m1) + 0.2
+
+
+def test_motion_table_and_flow_follow_a_fast_actor_past_a_spectator_of_the_same_colour():
+    frames, masks = zip(*(panned(t, actor_speed=10) for t in range(5)))
+    pri = learn_priors([frames[0]], [masks[0]], PriorParams(), [frames[1]])
+    assert pri.motion.shape == (2, 16)
+    # large residuals are likelier on the actor, near-zero ones on the background
+    assert pri.motion[1, -6:].mean() < pri.motion[0, -6:].mean()
+    assert pri.motion[0, 0] < pri.motion[1, 0]
+    assert not learn_priors([frames[0]], [masks[0]], PriorParams()).motion.any()  # no neighbours: flat
+    # the spectator (red, still in the world) costs more as foreground once motion is known
+    from tasks.segment.motion import MotionParams, frame_motion
+
+    spec = (panned(2, actor_speed=10)[0] != panned(2, actor_speed=10, distractor=False)[0]).any(axis=2) & ~masks[2]
+    mo = frame_motion(frames[2], frames[1], masks[1], MotionParams())
+    params = GraphCutParams()
+    with_r = unary_energies(frames[2], pri, masks[1], masks[1], params, mo.residual)
+    without = unary_energies(frames[2], pri, masks[1], masks[1], params)
+    assert (with_r[1] - with_r[0])[spec].mean() > (without[1] - without[0])[spec].mean() + 0.5 * params.sigma_r
+    ious = {}
+    for name, use in (("colour", False), ("motion", True)):
+        prev2 = prev = masks[0]
+        got = []
+        for t in range(1, 5):
+            m = segment_frame(frames[t], pri, params, prev, prev2, frames[t - 1] if use else None)
+            got.append(mask_iou(m, masks[t]))
+            prev2, prev = prev, m
+        ious[name] = float(np.mean(got))
+    # 10 px a frame is almost the actor's radius: without the flow the mask falls behind and is lost
+    assert ious["motion"] > 0.95
+    assert ious["colour"] < 0.8
+
+
+def test_motion_inputs_are_checked():
+    f0, m0 = panned(0)
+    f1, _ = panned(1)
+    pri = learn_priors([f0], [m0], PriorParams(), [f1])
+    with pytest.raises(InputError, match="prev_frame"):
+        segment_frame(f1, pri, GraphCutParams(), m0, m0, f0[:40])
+    with pytest.raises(InputError, match="neighbours"):
+        learn_priors([f0], [m0], PriorParams(), [f1, f1])
+    with pytest.raises(InputError, match="neighbour of keyframe 0"):
+        learn_priors([f0], [m0], PriorParams(), [f1[:40]])

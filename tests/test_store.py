@@ -55,6 +55,15 @@ def test_lookup_of_unknown_key_is_none_and_bad_keys_are_refused(store):
         store.read("c" * 64)
 
 
+def test_forget_drops_a_ref_but_keeps_its_content(store):
+    art = Artifact({"x": np.arange(3)}, {"kind": "dict", "fields": {}})
+    key = "c" * 64
+    store.put(_manifest(key, art), {"out": art})
+    assert store.forget(key) is True
+    assert store.lookup(key) is None and store.has_content(art.digest)
+    assert store.forget(key) is False
+
+
 def test_unwritable_root_is_reported_before_work(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
