@@ -141,6 +141,13 @@ class BodyModel:
     builds; later ~0.3 s). Not a task: flows build it through `load_body_model` and pass it in."""
 
     def __init__(self, config: BodyConfig | None = None) -> None:
+        import logging
+
+        import warp
+
+        # warp announces itself and every kernel load on stdout, which would corrupt the
+        # output of `reclothe eval --json`; its warnings still go to stderr
+        warp.config.log_level = max(warp.config.log_level, logging.WARNING)
         import anny
         import torch
 
