@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, ingest, segment, synth
+from flows.stages import Context, ingest, markers, segment, synth
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,8 @@ STAGES: tuple[Stage, ...] = (
           _built_by_ingest, synth.export, synth.metrics),
     Stage("segment", "silhouettes: graph cut over priors learned from keyframe masks, chains restarted at keyframes",
           segment.build, segment.export, segment.metrics),
+    Stage("markers", "marker-suit sequences only: detection, Feature Context + HOG descriptors, RVM pose regression, silhouette baseline",
+          markers.build, markers.export, markers.metrics),
 )
 
 

@@ -92,6 +92,14 @@ class SyntheticSource(_Model):
 Source = Annotated[VideoSource | ImageFolderSource | SyntheticSource, Field(discriminator="kind")]
 
 
+class MarkerSpec(_Model):
+    """A marker-suit sequence's pose estimation (thesis ch. 3): `train` names the sequence
+    whose frames and poses the regressors learn from (absent: this sequence is a training
+    sequence itself)."""
+
+    train: str | None = Field(default=None, pattern=NAME_PATTERN)
+
+
 class SequenceSpec(_Model):
     name: str = Field(pattern=NAME_PATTERN)
     description: str = ""
@@ -103,6 +111,7 @@ class SequenceSpec(_Model):
         default=None, description="folder of ground-truth mask PNGs (nonzero = actor), one per frame in file-name order, for eval"
     )
     edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
+    markers: MarkerSpec | None = Field(default=None, description="marker-suit pose estimation (`reclothe markers ...`)")
 
     @field_validator("edits")
     @classmethod

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import typing
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,9 +33,19 @@ class Context:
     progress: Any = None
     #: True under `reclothe eval`: stages may add nodes only evaluation needs (baselines)
     evaluating: bool = False
+    #: prepended to every node id this context adds: another sequence's stages built into
+    #: the same graph (keys do not depend on ids, so its cached results are found)
+    prefix: str = ""
 
     def add(self, node: Node) -> Node:
+        if self.prefix:
+            node = dataclasses.replace(node, id=self.prefix + node.id)
         return self.graph.add(node)
+
+    def sub(self, seq: Sequence, prefix: str) -> "Context":
+        """A context for `seq` that adds to this graph, under `prefix`, and shares its results."""
+        return Context(seq=seq, store=self.store, runner=self.runner, mode=self.mode, graph=self.graph,
+                       result=self.result, progress=self.progress, prefix=self.prefix + prefix)
 
     def value(self, node_id: str, output: str = "out") -> Any:
         """The decoded output of a node the graph needs to know to go on (e.g. a frame count)."""

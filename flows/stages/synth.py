@@ -33,6 +33,8 @@ from tasks.synth.frame import (
     render_frame,
     rest_body,
 )
+from tasks.markers.pattern import PatternParams, generate_pattern
+from tasks.markers.suit import SuitParams, make_suit, render_suit_frame
 from tasks.synth.mocap import MocapParams, motion_from_bvh, plan_from_motion
 from tasks.synth.preview import AnnotateParams, annotate
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence
@@ -85,19 +87,28 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
     ))
     camera = ctx.add(Node("synth/camera", plan_camera, STAGE, inputs={"plan": Out(plan.id)},
                           params=PlanCameraParams(width=p.width, height=p.height)))
-    frames, masks, bodies = {}, {}, {}
+    pattern = suit = None
+    if p.suit:  # the marker suit of thesis ch. 3 instead of clothes
+        pattern = ctx.add(Node("synth/pattern", generate_pattern, STAGE, params=PatternParams(seed=p.seed)))
+        suit = ctx.add(Node("synth/suit", make_suit, STAGE, inputs={"rest": Out(rest.id), "pattern": Out(pattern.id)},
+                            params=SuitParams(), resources={"body": BODY}))
+    frames, masks, bodies, labels, renders = {}, {}, {}, {}, {}
     for i in indices:
         body = ctx.add(Node(
             f"synth/body/{i:06d}", pose_frame, STAGE, inputs={"plan": Out(plan.id)},
             params=PoseFrameParams(frame=i, shape=p.shape), resources={"body": BODY}, frame=i,
         ))
-        shot = ctx.add(Node(
-            f"synth/render/{i:06d}", render_frame, STAGE,
-            inputs={"body": Out(body.id), "rest": Out(rest.id), "clothing": Out(clothing.id), "room": Out(room.id), "plan": Out(plan.id)},
-            params=RenderFrameParams(frame=i, width=p.width, height=p.height, spp=p.spp, ambient=p.ambient,
-                                     noise_sigma=p.noise_sigma, seed=p.seed),
-            outputs=("rgb", "mask", "alpha", "depth"), frame=i,
-        ))
+        rp = RenderFrameParams(frame=i, width=p.width, height=p.height, spp=p.spp, ambient=p.ambient,
+                               noise_sigma=p.noise_sigma, seed=p.seed)
+        common = {"body": Out(body.id), "rest": Out(rest.id), "room": Out(room.id), "plan": Out(plan.id)}
+        if suit is None:
+            shot = ctx.add(Node(f"synth/render/{i:06d}", render_frame, STAGE, inputs={**common, "clothing": Out(clothing.id)},
+                                params=rp, outputs=("rgb", "mask", "alpha", "depth"), frame=i))
+        else:
+            shot = ctx.add(Node(f"synth/render/{i:06d}", render_suit_frame, STAGE, inputs={**common, "suit": Out(suit.id)},
+                                params=rp, outputs=("rgb", "mask", "alpha", "depth", "labels"), frame=i))
+            labels[i] = Out(shot.id, "labels")
+        renders[i] = shot.id
         frames[i] = Out(shot.id, "rgb")
         masks[i] = Out(shot.id, "mask")
         bodies[i] = Out(body.id)
@@ -114,7 +125,8 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
                          params=ContactSheetParams(labels=tuple(shown))))
     ctx.outputs[STAGE] = {
         "params": p, "plan": Out(plan.id), "room": Out(room.id), "rest": Out(rest.id), "clothing": Out(clothing.id),
-        "bodies": bodies, "masks": masks, "renders": {i: f"synth/render/{i:06d}" for i in indices}, "sheet": Out(sheet.id),
+        "bodies": bodies, "masks": masks, "renders": renders, "sheet": Out(sheet.id),
+        "labels": labels, "pattern": Out(pattern.id) if pattern else None,
     }
     return {"frames": frames, "indices": indices, "camera": Out(camera.id), "width": p.width, "height": p.height, "fps": p.fps}
 

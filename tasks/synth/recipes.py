@@ -40,6 +40,19 @@ class LightSpec(_M):
     orbit_turns: float = 1.0
 
 
+class RandomMotion(_M):
+    """Varied poses for training: every `every_s` seconds a random preset of the library
+    (or of `presets`), turned by a random yaw in `yaw_deg`, each joint rotated further by a
+    random rotation of up to `jitter_deg` (root excluded), all clamped to the joint limits;
+    seeded by `seed`. Replaces `motion`."""
+
+    every_s: float = Field(default=0.4, gt=0)
+    presets: tuple[str, ...] = ()
+    yaw_deg: tuple[float, float] = (-180.0, 180.0)
+    jitter_deg: float = Field(default=20.0, ge=0)
+    seed: int = 0
+
+
 class CameraSpec(_M):
     position: tuple[float, float, float] = (0.0, -5.6, 1.1)
     target: tuple[float, float, float] = (0.0, 0.0, 1.0)
@@ -78,6 +91,8 @@ class SynthParams(TaskParams):
     )
     ambient: float = Field(default=0.05, ge=0, description="ambient radiance factor (white)")
     loose_shirt: bool = False
+    random_motion: RandomMotion | None = Field(default=None, description="seeded random poses instead of `motion` (training data)")
+    suit: bool = Field(default=False, description="the actor wears the marker suit (thesis ch. 3) instead of clothes")
     noise_sigma: float = Field(default=1.5, ge=0, description="sensor noise, std. dev. in 8-bit sRGB levels")
     spp: int = Field(default=4, ge=1)
     truth_keyframes: int = Field(
@@ -142,7 +157,54 @@ def mocap(**overrides: object) -> SynthParams:
     return SynthParams.model_validate({**base, **overrides})
 
 
-RECIPES = {"yoga": yoga, "dynamic_light": dynamic_light, "walk": walk, "mocap": mocap}
+def markers(**overrides: object) -> SynthParams:
+    """The actor in the marker suit, 640x360 (a marker spans ~5-10 px, as in the thesis),
+    filmed from the front by a static camera under soft light; random poses by default."""
+    base = {
+        "frames": 3000,
+        "width": 640,
+        "height": 360,
+        "suit": True,
+        "random_motion": {"every_s": 0.4, "seed": 0, "yaw_deg": (-60.0, 60.0)},
+        "camera": {"position": (0.0, -4.8, 1.0), "target": (0.0, 0.0, 0.95), "hfov_deg": 44.0},
+        "lights": [
+            {"position": (-1.5, -3.0, 2.8), "intensity": (26.0, 26.0, 26.0)},
+            {"position": (2.0, -2.5, 1.6), "intensity": (12.0, 12.0, 12.0)},
+        ],
+        "ambient": 0.12,
+        "spp": 4,
+        "truth_keyframes": 20,
+    }
+    return SynthParams.model_validate({**base, **overrides})
+
+
+RECIPES = {"yoga": yoga, "dynamic_light": dynamic_light, "walk": walk, "mocap": mocap, "markers": markers}
+
+
+def motion_keys(params: SynthParams, duration: float) -> tuple[list[tuple[float, np.ndarray]], np.ndarray, np.ndarray]:
+    """Keyframes [(t, (J, 3) rotvecs)] and the yaw keys (times, degrees) of a recipe."""
+    rm = params.random_motion
+    if rm is None:
+        return ([(k.t, preset(k.preset)) for k in params.motion], np.array([k.t for k in params.motion]),
+                np.array([k.yaw_deg for k in params.motion]))
+    from tasks.body.joints import clamp_to_limits
+    from tasks.synth.poses import POSES
+
+    names = list(rm.presets or sorted(POSES))
+    rng = np.random.default_rng([rm.seed, 11])
+    n = int(np.ceil(duration / rm.every_s)) + 2
+    times = np.arange(n) * rm.every_s
+    keys = []
+    for t in times:
+        r = preset(names[int(rng.integers(len(names)))]).astype(np.float64)
+        if rm.jitter_deg > 0:
+            axis = rng.normal(size=(J - 1, 3))
+            axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+            ang = np.radians(rng.uniform(0, rm.jitter_deg, (J - 1, 1)))
+            jit = Rotation.from_rotvec(axis * ang)
+            r[1:] = (jit * Rotation.from_rotvec(r[1:])).as_rotvec()
+        keys.append((float(t), clamp_to_limits(r.astype(np.float32))))
+    return keys, times, rng.uniform(rm.yaw_deg[0], rm.yaw_deg[1], n)
 
 
 @dataclass(frozen=True)
@@ -192,9 +254,9 @@ def plan_sequence(params: SynthParams) -> SequencePlan:
     """Expand a recipe into per-frame poses, cameras and lights."""
     n = params.frames
     times = np.arange(n, dtype=np.float64) / params.fps
-    keys = [(k.t, preset(k.preset)) for k in params.motion]
+    keys, key_t, key_yaw = motion_keys(params, float(times[-1]) if n else 0.0)
     rot = interpolate(times, keys)
-    yaw = np.radians(np.interp(times, [k.t for k in params.motion], [k.yaw_deg for k in params.motion]))
+    yaw = np.radians(np.interp(times, key_t, key_yaw))
     if params.walk_path:
         xy, path_yaw = _walk(times, np.asarray(params.walk_path, float), times[-1] if n > 1 else 1.0)
         yaw = yaw + path_yaw
