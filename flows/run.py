@@ -110,11 +110,23 @@ def _execute_here(store_url: str, payload: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _warm_up() -> bool:
+def _warm_up(threads: int | None = None) -> bool:
     import importlib
 
     importlib.import_module("flows.worker")  # zarr, numpy, pydantic and the codec come with it
+    if threads:
+        import cv2
+
+        cv2.setNumThreads(threads)
     return True
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment that caps a worker process's native thread pools (BLAS, OpenMP, torch; and
+    OpenCV through `_warm_up`) at `threads`: local workers split the machine instead of
+    oversubscribing it."""
+    n = str(threads)
+    return {"OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "MKL_NUM_THREADS": n}
 
 
 class DaskExecutor:
@@ -126,15 +138,19 @@ class DaskExecutor:
 
         self.store_url = store_url
         self._cluster = None
+        threads = None
         if not os.environ.get("RECLOTHE_LOG"):
             logging.getLogger("distributed").setLevel(logging.WARNING)
         if scheduler == "processes":
             # Ready nodes go to workers at once instead of queueing on the scheduler: nodes
             # are small and many, and a worker should not sit idle for a round trip.
+            n = workers or max(1, min(os.cpu_count() or 1, 8))
+            threads = max(1, (os.cpu_count() or 1) // n)
             with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
                 self._cluster = LocalCluster(
-                    n_workers=workers or max(1, min(os.cpu_count() or 1, 8)),
+                    n_workers=n,
                     threads_per_worker=1,
+                    env=thread_env(threads),
                     processes=True,
                     host="127.0.0.1",
                     dashboard_address="127.0.0.1:0",
@@ -146,7 +162,7 @@ class DaskExecutor:
             self.client = Client(scheduler, timeout="20s")
         # Import the engine on every worker now, so worker start-up is paid (and measured)
         # here rather than inside the first nodes.
-        self.client.run(_warm_up)
+        self.client.run(_warm_up, threads)
         try:
             self.dashboard = self.client.dashboard_link
         except Exception:

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from pydantic import Field
-from scipy.cluster.vq import kmeans2
 from scipy.spatial import cKDTree
 
 from schemas.errors import InputError
@@ -97,7 +96,7 @@ def learn_codebook(histograms: list[np.ndarray], params: CodebookParams) -> np.n
     rng = np.random.default_rng(params.seed)
     if len(x) > params.max_samples:
         x = x[rng.choice(len(x), params.max_samples, replace=False)]
-    centres, _ = kmeans2(x, params.size, minit="++", seed=rng, iter=20)
+    centres, _ = kmeans(x, params.size, params.seed)
     return centres.astype(np.float32)
 
 
@@ -183,3 +182,38 @@ def pose_descriptor(frame: np.ndarray, mask: np.ndarray, markers: Markers, codeb
     H, W = mask.shape
     x[N + M :] = markers.bbox / np.array([W, H, W, H], np.float32)
     return x
+
+
+def kmeans(x: np.ndarray, k: int, seed: int, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Lloyd's k-means with k-means++ seeding, distances by matrix products (fast for the
+    thousands of 300-dimensional rows here): (centres (k, D) float64, labels (n,))."""
+    x = np.asarray(x, np.float64)
+    n = len(x)
+    if not 1 <= k <= n:
+        raise InputError(f"k-means needs 1 <= k <= {n} rows, got k = {k}")
+    rng = np.random.default_rng(seed)
+    sq = (x**2).sum(axis=1)
+    centres = np.empty((k, x.shape[1]))
+    centres[0] = x[rng.integers(n)]
+    d2 = np.maximum(sq - 2 * x @ centres[0] + centres[0] @ centres[0], 0)
+    for j in range(1, k):
+        total = d2.sum()
+        c = x[rng.choice(n, p=d2 / total)] if total > 0 else x[rng.integers(n)]
+        centres[j] = c
+        d2 = np.minimum(d2, np.maximum(sq - 2 * x @ c + c @ c, 0))
+    labels = np.zeros(n, np.int64)
+    for it in range(iters):
+        dist = sq[:, None] - 2 * x @ centres.T + (centres**2).sum(axis=1)[None]
+        new = np.argmin(dist, axis=1)
+        if it and np.array_equal(new, labels):
+            break
+        labels = new
+        counts = np.bincount(labels, minlength=k)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, labels, x)
+        filled = counts > 0
+        centres[filled] = sums[filled] / counts[filled, None]
+        if not filled.all():  # an empty cluster restarts at the row farthest from its centre
+            far = np.argsort(-dist[np.arange(n), labels])[: int((~filled).sum())]
+            centres[~filled] = x[far]
+    return centres, labels

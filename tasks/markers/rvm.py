@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
-from scipy.cluster.vq import kmeans2
 
 from schemas.errors import InputError
 from schemas.params import TaskParams
@@ -30,6 +29,7 @@ class RvmParams(TaskParams):
     basis: int = Field(default=512, ge=2, description="S, basis descriptors picked by k-means (thesis: 512, 768, 1024, 1500)")
     width: float = Field(default=0.5, gt=0, description="kernel width in median basis distances")
     iterations: int = Field(default=5000, ge=1, description="most add / re-estimate / delete steps")
+    adds_per_step: int = Field(default=8, ge=1, description="basis functions a step may add at once (1: Tipping & Faul exactly)")
     tol: float = Field(default=1e-3, gt=0, description="stop when the best step gains less log marginal likelihood (nats, x2) than this")
     seed: int = 0
 
@@ -62,7 +62,9 @@ def pick_basis(x: np.ndarray, s: int, seed: int) -> np.ndarray:
     """Indices of `s` training rows: for each of s k-means centres, the nearest descriptor."""
     if s >= len(x):
         return np.arange(len(x))
-    centres, _ = kmeans2(x.astype(np.float64), s, minit="++", seed=np.random.default_rng(seed), iter=10)
+    from tasks.markers.descriptors import kmeans
+
+    centres, _ = kmeans(x, s, seed, iters=10)
     d2 = (centres**2).sum(1)[:, None] - 2 * centres @ x.T + (x**2).sum(1)[None]
     return np.unique(np.argmin(d2, axis=1))
 
@@ -98,12 +100,13 @@ def fit_weights(phi: np.ndarray, y: np.ndarray, params: RvmParams) -> tuple[np.n
         H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
         sigma = np.linalg.inv(H)
         m = beta * sigma @ pty[k]
-        resid = float(((y - phi[:, k] @ m) ** 2).sum())
-        gamma = 1 - alpha[k] * np.diag(sigma)
-        beta = V * max(n - gamma.sum(), 1e-6) / max(resid, 1e-30)
-        H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
-        sigma = np.linalg.inv(H)
-        m = beta * sigma @ pty[k]
+        if it % 5 == 1:  # beta every few steps (each change moves every s and q)
+            resid = float(((y - phi[:, k] @ m) ** 2).sum())
+            gamma = 1 - alpha[k] * np.diag(sigma)
+            beta = V * max(n - gamma.sum(), 1e-6) / max(resid, 1e-30)
+            H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
+            sigma = np.linalg.inv(H)
+            m = beta * sigma @ pty[k]
         pk = ptp[:, k]
         ps = pk @ sigma
         S = beta * dg - beta**2 * np.einsum("ij,ij->i", ps, pk)
@@ -134,9 +137,19 @@ def fit_weights(phi: np.ndarray, y: np.ndarray, params: RvmParams) -> tuple[np.n
         mu[k] = m
         if not np.isfinite(gain[i]) or gain[i] < params.tol:
             break
+        if re[i]:
+            # re-estimation is safe in parallel (it moves no basis in or out): all at once
+            alpha[re] = best[re]
+            continue
         if act[i] and bad[i]:
             excluded[i] = True  # numerically redundant: never re-added (it would cycle)
         alpha[i] = best[i] if theta[i] > 0 else np.inf
+        if add[i] and params.adds_per_step > 1:
+            # the next best additions too (their gains were computed against the same model:
+            # an approximation that later re-estimates and deletions correct)
+            more = np.flatnonzero(add & (gain > params.tol))
+            more = more[np.argsort(-gain[more])][1 : params.adds_per_step]
+            alpha[more] = best[more]
     k = np.flatnonzero(np.isfinite(alpha))
     H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
     mu[:] = 0
