@@ -145,6 +145,65 @@ def augment(
     _guard(go)
 
 
+markers_app = typer.Typer(help="Marker-suit pose estimation (thesis ch. 3): train the regressors, regress a sequence.",
+                          no_args_is_help=True)
+app.add_typer(markers_app, name="markers")
+
+
+def _markers(seq: str, want_train: bool, store: str, out: Path, scheduler: str, workers: int | None,
+             sequences: Path | None, quiet: bool) -> None:
+    def go() -> None:
+        sequence = _sequence(seq, None, sequences)
+        spec = sequence.spec.markers
+        if spec is None:
+            _fail(f"{seq!r} is not a marker-suit sequence (its spec has no `markers:` entry; see sequences/markers_test.yaml)", 2)
+        if want_train and spec.train is not None:
+            sequence = _sequence(spec.train, None, sequences)  # train what this sequence is regressed with
+        st = _store(store, write=True)
+        progress = None if quiet else RichProgress(err, label=sequence.name)
+        with _runner(st, scheduler, workers, quiet) as runner:
+            from flows.pipeline import augment as run_augment
+
+            try:
+                _, summary = run_augment(sequence, st, runner, out_dir=out / sequence.name, stage="markers", progress=progress)
+            finally:
+                if progress is not None:
+                    progress.close()
+        out_console.print(f"[bold]{sequence.name}[/]: {summary['nodes']} nodes, {summary['cache_hits']} cached, "
+                          f"{summary['computed']} computed in {summary['wall_s']:.1f} s")
+        for f in summary["outputs"]:
+            if "/markers/" in f or f.endswith("run.json"):
+                out_console.print(f"  wrote {f}")
+        for name, why in summary["stopped"].items():
+            err.print(f"[yellow]stopped before {name}:[/] {why}", highlight=False)
+
+    _guard(go)
+
+
+@markers_app.command("train")
+def markers_train(seq: SeqArg = None, store: StoreOpt = DEFAULT_STORE, out: OutOpt = Path(DEFAULT_OUT),
+                  scheduler: SchedOpt = "processes", workers: WorkersOpt = None, sequences: SeqDirOpt = None,
+                  quiet: QuietOpt = False) -> None:
+    """Train the marker regressors (one RVM per basis size S, and the silhouette baseline) on a
+    marker-suit training sequence, or on the training sequence a test sequence names.
+
+    Example: [bold]reclothe markers train markers_train[/]
+    """
+    _markers(seq or "", True, store, out, scheduler, workers, sequences, quiet)
+
+
+@markers_app.command("run")
+def markers_run(seq: SeqArg = None, store: StoreOpt = DEFAULT_STORE, out: OutOpt = Path(DEFAULT_OUT),
+                scheduler: SchedOpt = "processes", workers: WorkersOpt = None, sequences: SeqDirOpt = None,
+                quiet: QuietOpt = False) -> None:
+    """Regress the poses of a marker-suit sequence (training first if needed): OUT/SEQ/markers/
+    poses.json, and with ground truth errors.json and the plots of thesis Figs. 3.8 and 3.9.
+
+    Example: [bold]reclothe markers run markers_test[/]  ·  then [bold]reclothe eval markers_test --stage markers --json[/]
+    """
+    _markers(seq or "", False, store, out, scheduler, workers, sequences, quiet)
+
+
 edit_app = typer.Typer(help="Add or replace keyframe edits in sequences/SEQ.edits.yaml.", no_args_is_help=True)
 app.add_typer(edit_app, name="edit")
 

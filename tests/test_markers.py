@@ -235,3 +235,73 @@ def test_pose_descriptor_is_u_304_and_zero_without_markers(pattern):
     assert np.allclose(x[300:], np.array([30, 30, 200, 200]) / 260)
     empty = markers_of(np.zeros((0, 2)), [], 200)
     assert not pose_descriptor(img, mask, empty, cbs, DescriptorParams()).any()
+
+
+# -- the markers stage, end to end on tiny marker-suit sequences ------------------------
+
+
+def tiny_marker_seqs(tmp_path):
+    from flows import sequences
+
+    d = tmp_path / "sequences"
+    d.mkdir(exist_ok=True)
+    common = "recipe: markers, params: {fps: 4, width: 320, height: 180, spp: 1, truth_keyframes: 3"
+    (d / "mtrain.yaml").write_text(
+        f"name: mtrain\nsource: {{kind: synthetic, {common}, frames: 14, random_motion: {{every_s: 0.5, seed: 0, yaw_deg: [-30, 30]}}}}}}\n"
+        "markers: {}\n")
+    (d / "mtest.yaml").write_text(
+        f"name: mtest\nsource: {{kind: synthetic, {common}, frames: 5, seed: 1, random_motion: {{every_s: 1.0, seed: 1, yaw_deg: [-20, 20]}}}}}}\n"
+        "markers: {train: mtrain}\n")
+    return sequences.load("mtrain", d), sequences.load("mtest", d)
+
+
+@pytest.mark.body
+def test_markers_stage_trains_then_regresses_a_test_sequence_reusing_the_training(tmp_path, store):
+    from flows.pipeline import augment, evaluate
+    from flows.run import Runner
+
+    train, test = tiny_marker_seqs(tmp_path)
+    with Runner(store, scheduler="sync") as r:
+        ctx, summary = augment(train, store, r, out_dir=tmp_path / "out" / "mtrain")
+    o = ctx.outputs["markers"]
+    assert o["trained"]["sizes"] == [14]  # fewer frames than the smallest S: all of them
+    labels = ctx.read(ctx.outputs["synth"]["labels"][0], np.ndarray)
+    assert set(np.unique(labels)) >= {-2, -1, 0, 1, 2}  # the suit is on, with all three marker classes
+    x = ctx.read(o["per_frame"]["x"][3], np.ndarray)
+    assert x.shape == (304,) and x[:200].sum() == pytest.approx(1, abs=1e-4)
+    with Runner(store, scheduler="sync") as r:
+        ctx2, _ = augment(test, store, r, out_dir=tmp_path / "out" / "mtest")
+        metrics = evaluate(test, store, r, stage="markers")
+    ran = set(ctx2.result.ran)
+    # the training sequence's nodes were built into the test graph under train/ and all found cached
+    assert any(n.startswith("train/markers/rvm/") for n in ctx2.graph.nodes)
+    assert not any(n.startswith("train/") for n in ran)
+    assert {f"markers/predict/{k}/S14" for k in ("markers", "baseline")} <= ran
+    assert metrics["frames"] == 5 and metrics["no_pose_frames"] == 0
+    assert 0 < metrics["err_deg"] < 60 and 0 < metrics["baseline_err_deg"] < 60
+    out = tmp_path / "out" / "mtest" / "markers"
+    assert {"poses.json", "errors.json", "error_per_joint.png", "markers_vs_silhouette.png"} <= {p.name for p in out.iterdir()}
+
+
+def test_models_from_another_layout_are_refused_by_name():
+    from tasks.markers.descriptors import Codebooks, DescriptorParams
+    from tasks.markers.pose import FrameFeatures, pose_descriptor
+
+    cbs = Codebooks(fc=np.ones((200, 180), np.float32), hog=np.ones((100, 36), np.float32))
+    four_classes = FrameFeatures(fc=np.ones((5, 240), np.float32), hog=np.ones((64, 36), np.float32),
+                                 bbox=np.zeros(4, np.float32), valid=True)
+    with pytest.raises(InputError, match="240 bins, the codebook 180"):
+        pose_descriptor(four_classes, cbs, DescriptorParams())
+
+
+def test_frames_without_markers_are_flagged_and_interpolated():
+    from tasks.markers.pose import PredictParams, predict_poses
+    from tasks.markers.rvm import RvmParams, train_rvm
+
+    rng = np.random.default_rng(0)
+    x = rng.random((40, 6))
+    model = train_rvm(x, np.stack([x[:, 0], 2 * x[:, 1]], axis=1), RvmParams(basis=20))
+    xs = [x[0], np.zeros(6), x[2]]
+    p = predict_poses(model, xs, PredictParams(smooth_frames=0))
+    assert p.valid.tolist() == [True, False, True]
+    assert np.allclose(p.y[1], (p.y[0] + p.y[2]) / 2)  # no silent zero pose: filled from its neighbours

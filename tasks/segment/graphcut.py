@@ -48,6 +48,14 @@ class GraphCutParams(TaskParams):
         ),
     )
     sigma_roi: float = Field(default=4.0, ge=0)
+    crop: float = Field(
+        default=3.0, ge=0,
+        description=(
+            "solve only inside the previous mask's box grown by this many ROI margins (0: the whole "
+            "frame); beyond it foreground would cost sigma_roi * (crop - 1) per pixel or more, so "
+            "those pixels are background - and a 1080p cut costs a fraction"
+        ),
+    )
     keep_connected: bool = Field(
         default=True, description="keep only the foreground regions that overlap the previous mask (the actor moves, it does not jump)"
     )
@@ -88,7 +96,7 @@ def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, p
     return e[0].astype(np.float32), e[1].astype(np.float32), ft
 
 
-@task(version=2, libraries=("opencv-python-headless", "PyMaxflow"))
+@task(version=3, libraries=("opencv-python-headless", "PyMaxflow"))
 def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
                   prev: np.ndarray | None = None, prev2: np.ndarray | None = None,
                   prev_frame: np.ndarray | None = None) -> np.ndarray:
@@ -96,8 +104,6 @@ def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
     previous frames' masks (H, W) bool, or None at the start of a chain; `prev_frame`: the
     previous frame's image (H, W, 3) uint8 (in chain order), or None for a fixed camera and
     no motion term."""
-    import maxflow
-
     H, W = frame.shape[:2]
     for name, m in (("prev", prev), ("prev2", prev2)):
         if m is not None and (m.shape != (H, W) or m.dtype != bool):
@@ -112,6 +118,25 @@ def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
         # by the same flow (one frame's motion of misalignment left, within the smoothing)
         prev = warp_mask(prev, mo.flow) if prev is not None else None
         prev2 = warp_mask(prev2, mo.flow) if prev2 is not None else None
+    out = np.zeros((H, W), bool)
+    if params.crop > 0 and params.roi_margin > 0 and params.sigma_roi > 0 and prev is not None and prev.any():
+        rows, cols = np.nonzero(prev.any(axis=1))[0], np.nonzero(prev.any(axis=0))[0]
+        pad = int(np.ceil(params.crop * max(2.0, params.roi_margin * float(rows[-1] - rows[0] + 1))))
+        box = (slice(max(0, rows[0] - pad), min(H, rows[-1] + 1 + pad)), slice(max(0, cols[0] - pad), min(W, cols[-1] + 1 + pad)))
+        frame, prev = frame[box], prev[box]
+        prev2 = prev2[box] if prev2 is not None else None
+        residual = residual[box] if residual is not None else None
+    else:
+        box = (slice(0, H), slice(0, W))
+    out[box] = _cut(frame, priors, params, prev, prev2, residual)
+    return out
+
+
+def _cut(frame: np.ndarray, priors: Priors, params: GraphCutParams, prev: np.ndarray | None,
+         prev2: np.ndarray | None, residual: np.ndarray | None) -> np.ndarray:
+    import maxflow
+
+    H, W = frame.shape[:2]
     e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params, residual)
     g = maxflow.Graph[float]()
     nodes = g.add_grid_nodes((H, W))
