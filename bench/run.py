@@ -13,7 +13,7 @@ engine.*: a graph of FRAMES x 15 trivial per-frame tasks (a chain of 15 per fram
   2 local worker processes, ideal = sum of the tasks' own times / 2; worker start-up is
   reported apart as engine.cluster_start_s.
 body.*, render.*: see bench_body_render; synth.*: see bench_synth; segment.*: see
-bench_segment and bench_segment_sequence.
+bench_segment and bench_segment_sequence; markers.*: see bench_markers.
 """
 
 from __future__ import annotations
@@ -209,6 +209,69 @@ def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, floa
     return out
 
 
+def bench_markers() -> dict[str, float]:
+    """The per-frame marker pipeline once trained, on one core (OpenCV one thread), on a
+    640x360 marker-suit frame: graph cut (previous mask and frame given), detection, Feature
+    Context + HOG, descriptor, RVM prediction with 512 relevance vectors:
+    markers.fps_640x360 (and the parts in ms)."""
+    import cv2
+
+    from tasks.body.model import BodyModel
+    from tasks.markers.descriptors import Codebooks, DescriptorParams
+    from tasks.markers.detect import DetectParams, LearnColourParams, detect_markers, learn_colours
+    from tasks.markers.pattern import PatternParams, generate_pattern
+    from tasks.markers.pose import PredictParams, frame_features, pose_descriptor, predict_poses, V
+    from tasks.markers.rvm import RvmModel
+    from tasks.markers.suit import SuitParams, make_suit, render_suit_frame
+    from tasks.segment.graphcut import GraphCutParams, segment_frame
+    from tasks.segment.priors import PriorParams, learn_priors
+    from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, pose_frame, rest_body
+    from tasks.synth.recipes import markers, plan_sequence
+    from tasks.synth.scene import RoomParams, build_room
+
+    body = BodyModel()
+    p = markers(frames=3)
+    plan = plan_sequence(p)
+    rest = rest_body(body, ShapeParams(shape=p.shape))
+    suit = make_suit(body, rest, generate_pattern(PatternParams()), SuitParams())
+    room = build_room(RoomParams())
+    shots = [render_suit_frame(pose_frame(plan, body, PoseFrameParams(frame=i, shape=p.shape)), rest, suit, room, plan,
+                               RenderFrameParams(frame=i, width=p.width, height=p.height, spp=p.spp, ambient=p.ambient))
+             for i in (1, 2)]
+    a, b = shots
+    colours = learn_colours([a.rgb], [a.labels], LearnColourParams())
+    pri = learn_priors([a.rgb], [a.mask], PriorParams(), [b.rgb])
+    rng = np.random.default_rng(0)
+    cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32) / 90, hog=rng.random((100, 36)).astype(np.float32) / 6)
+    model = RvmModel(basis=rng.random((512, 304)).astype(np.float32) / 50, weights=rng.normal(size=(513, V)).astype(np.float32),
+                     width=0.2, y_mean=np.zeros(V, np.float32), y_scale=np.ones(V, np.float32), alpha=np.ones(513, np.float32),
+                     beta=1.0, candidates=512, iterations=1)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    parts: dict[str, list[float]] = {k: [] for k in ("segment", "detect", "features", "descriptor", "regress")}
+    try:
+        for _ in range(5):
+            t0 = time.perf_counter()
+            mask = segment_frame(b.rgb, pri, GraphCutParams(), a.mask, a.mask, a.rgb)
+            t1 = time.perf_counter()
+            mk = detect_markers(b.rgb, mask, colours, DetectParams())
+            t2 = time.perf_counter()
+            ft = frame_features(b.rgb, mask, mk, DescriptorParams())
+            t3 = time.perf_counter()
+            x = pose_descriptor(ft, cbs, DescriptorParams())
+            t4 = time.perf_counter()
+            predict_poses(model, [x], PredictParams(smooth_frames=0))
+            t5 = time.perf_counter()
+            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+                parts[k].append(v)
+    finally:
+        cv2.setNumThreads(threads)
+    out = {f"markers.{k}_ms": round(1e3 * min(v), 2) for k, v in parts.items()}
+    out["markers.markers_detected"] = int(len(mk.xy))
+    out["markers.fps_640x360"] = round(1e3 / sum(out[f"markers.{k}_ms"] for k in parts), 1)
+    return out
+
+
 def bench_synth(names: list[str], workers: int) -> dict[str, float]:
     """Generating whole synthetic sequences through the engine on local workers, then a
     fully cached re-run: synth.<name>_generate_s, synth.<name>_cached_rerun_s."""
@@ -246,8 +309,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment",
-                    help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole sequence)")
+    ap.add_argument("--only", default="engine,body,synth,segment,markers",
+                    help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
+                         "sequence), markers (the per-frame marker pipeline)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment bench (kept; default: a temporary one, rendering first)")
     a = ap.parse_args()
@@ -263,6 +327,8 @@ def main() -> None:
         results.update(bench_synth(small if a.quick else [*small, "yoga"], a.workers))
     if "segment" in only:
         results.update(bench_segment_sequence("yoga-small" if a.quick else "yoga", a.store))
+    if "markers" in only:
+        results.update(bench_markers())
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

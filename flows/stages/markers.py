@@ -50,9 +50,8 @@ STAGE = "markers"
 BASIS_SIZES = (512, 768, 1024, 1500)
 
 
-def _per_frame(ctx: Context, seq_out: dict[str, Any], colours: Out, codebooks: Out | None,
-               shape_cb: Out | None) -> dict[str, dict[int, Out]]:
-    """Detection, features, targets (and, given codebooks, descriptors) for every frame."""
+def _per_frame(ctx: Context, colours: Out) -> dict[str, dict[int, Out]]:
+    """Detection, features, Shape Context and (with ground truth) targets for every frame."""
     ing, synth, seg = ctx.outputs["ingest"], ctx.outputs.get("synth"), ctx.outputs["segment"]
     out: dict[str, dict[int, Out]] = {"markers": {}, "features": {}, "targets": {}, "x": {}, "sc": {}, "xs": {}}
     for i in ing["indices"]:
@@ -92,7 +91,7 @@ def build_training(ctx: Context) -> dict[str, Any]:
     colours = ctx.add(Node("markers/colours", learn_colours, STAGE, inputs={"frames": [frames[k] for k in keys],
                                                                             "labels": [synth["labels"][k] for k in keys]},
                            params=LearnColourParams()))
-    per = _per_frame(ctx, synth, Out(colours.id), None, None)
+    per = _per_frame(ctx, Out(colours.id))
     idx = sorted(per["features"])
     codebooks = ctx.add(Node("markers/codebooks", learn_codebooks, STAGE, inputs={"features": [per["features"][i] for i in idx]},
                              params=CodebooksParams()))
@@ -128,7 +127,7 @@ def build(ctx: Context) -> bool:
                 ctx.blocked.update(sub.blocked)
                 return False
         trained = build_training(sub)
-        per = _per_frame(ctx, ctx.outputs.get("synth") or {}, trained["colours"], None, None)
+        per = _per_frame(ctx, trained["colours"])
         _descriptors(ctx, per, trained["codebooks"], trained["shape_codebook"])
         own = {"per_frame": per}
     per = own["per_frame"]

@@ -37,7 +37,9 @@ def hsv(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 class LearnColourParams(TaskParams):
-    min_std: tuple[float, float, float] = Field(default=(4.0, 0.04, 0.06), description="floor of the learned std (hue °, S, V)")
+    min_std: tuple[float, float, float] = Field(
+        default=(4.0, 0.04, 0.15), description="floor of the learned std (hue °, S, V); V varies with shading (thesis §3.4.2), so its floor is wide"
+    )
 
 
 @task(version=1, libraries=("opencv-python-headless",))
@@ -87,7 +89,7 @@ def likelihoods(frame: np.ndarray, colours: ColourModel) -> np.ndarray:
 class DetectParams(TaskParams):
     marker_frac: float = Field(default=0.014, gt=0, description="a marker's size as a fraction of the silhouette height (2.5 cm / 1.75 m)")
     blur: float = Field(default=0.35, gt=0, description="Gaussian blur sigma, in marker sizes")
-    min_score: float = Field(default=0.25, gt=0, description="smallest blurred likelihood difference that counts as a marker")
+    min_score: float = Field(default=0.08, gt=0, description="smallest blurred likelihood difference that counts as a marker")
     min_px: float = Field(default=3.0, gt=0, description="smallest marker size in px the scales are clamped to")
 
 
