@@ -51,7 +51,7 @@ def test_spec_errors_point_into_the_spec(tmp_path, store):
             augment(tiny(tmp_path, colour=3), store, r, out_dir=None)
         bad = tiny(tmp_path)
         bad = Sequence(bad.spec.model_copy(update={"source": SyntheticSource(recipe="ballet")}), tmp_path, Edits(), tmp_path / "e.yaml")
-        with pytest.raises(SpecError, match="unknown recipe; recipes are dynamic_light, mocap, walk, yoga"):
+        with pytest.raises(SpecError, match="unknown recipe; recipes are dynamic_light, markers, mocap, walk, yoga"):
             augment(bad, store, r, out_dir=None)
 
 
