@@ -168,3 +168,17 @@ def test_a_bvh_capture_drives_a_sequence(tmp_path):
     missing = tiny(tmp_path, recipe="mocap", bvh="nope.bvh")
     with Runner(st, scheduler="sync") as r, pytest.raises(Exception, match=r"BVH capture .*nope.bvh does not exist"):
         augment(missing, st, r, out_dir=None)
+
+
+def test_random_motion_is_seeded_varied_and_within_the_joint_limits():
+    from tasks.body.joints import within_limits
+    from tasks.synth.recipes import markers, plan_sequence
+
+    a = plan_sequence(markers(frames=40, fps=10.0))
+    b = plan_sequence(markers(frames=40, fps=10.0))
+    c = plan_sequence(markers(frames=40, fps=10.0, random_motion={"every_s": 0.4, "seed": 5}))
+    assert np.array_equal(a.rotvecs, b.rotvecs) and not np.array_equal(a.rotvecs, c.rotvecs)
+    assert within_limits(a.rotvecs)[:, 1:].mean() > 0.99  # keys are clamped; slerp between them stays (almost) inside
+    # poses change over the sequence (a new random key every 0.4 s), and smoothly between keys
+    step = np.abs(np.diff(a.rotvecs[:, 1:], axis=0)).max(axis=(1, 2))
+    assert np.abs(a.rotvecs[0] - a.rotvecs[20]).max() > 0.2 and np.median(step) < 0.5 * np.abs(a.rotvecs[0] - a.rotvecs[20]).max()
