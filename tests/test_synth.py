@@ -179,6 +179,8 @@ def test_random_motion_is_seeded_varied_and_within_the_joint_limits():
     c = plan_sequence(markers(frames=40, fps=10.0, random_motion={"every_s": 0.4, "seed": 5}))
     assert np.array_equal(a.rotvecs, b.rotvecs) and not np.array_equal(a.rotvecs, c.rotvecs)
     assert within_limits(a.rotvecs)[:, 1:].mean() > 0.99  # keys are clamped; slerp between them stays (almost) inside
-    # poses change over the sequence (a new random key every 0.4 s), and smoothly between keys
-    step = np.abs(np.diff(a.rotvecs[:, 1:], axis=0)).max(axis=(1, 2))
-    assert np.abs(a.rotvecs[0] - a.rotvecs[20]).max() > 0.2 and np.median(step) < 0.5 * np.abs(a.rotvecs[0] - a.rotvecs[20]).max()
+    # poses change over the sequence (a new random key every 0.4 s), continuously between keys
+    r = a.rotvecs[:, 1:]
+    assert (r.std(axis=0).max(axis=1) > 0.1).mean() > 0.8  # most joints move
+    d1, d4 = np.abs(r[1:] - r[:-1]).mean(), np.abs(r[4:] - r[:-4]).mean()
+    assert d1 < 0.6 * d4
