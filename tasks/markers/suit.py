@@ -18,10 +18,10 @@ from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import MAJOR_JOINTS
 from tasks.body.model import BodyModel
-from tasks.render.color import linear_to_srgb_fast, srgb_to_linear
-from tasks.render.embree import Mesh, PointLight, RenderParams, View, ambient_occlusion, render
+from tasks.render.color import srgb_to_linear
+from tasks.render.embree import Mesh, ambient_occlusion
 from tasks.markers.pattern import Pattern, TextureParams, pattern_texture
-from tasks.synth.frame import BodyFrame, RenderFrameParams, RestBody, room_meshes
+from tasks.synth.frame import BodyFrame, RenderFrameParams, RestBody, room_meshes, shoot
 from tasks.synth.recipes import SequencePlan
 from tasks.synth.scene import Room
 
@@ -86,20 +86,10 @@ def suit_meshes(body: BodyFrame, rest: RestBody, suit: Suit, ao: np.ndarray | No
 def render_suit_frame(body: BodyFrame, rest: RestBody, suit: Suit, room: Room, plan: SequencePlan,
                       params: RenderFrameParams) -> SuitFrame:
     """Render the actor in the marker suit in the room under the frame's lights."""
-    i = params.frame
     rooms = room_meshes(room)
     skin = np.broadcast_to(suit.skin, body.vertices.shape).astype(np.float32)
     ao = ambient_occlusion(body.vertices, body.normals, [Mesh(body.vertices, rest.faces, albedo=skin), rooms[0]], params.ao)
-    actor = suit_meshes(body, rest, suit, ao)
-    lights = [PointLight(plan.light_pos[i, j], plan.light_rgb[i, j]) for j in range(plan.light_pos.shape[1])]
-    view = View(plan.K[i], plan.R[i], plan.t[i], params.width, params.height)
-    res = render(actor + rooms, lights, view, RenderParams(spp=params.spp, ambient=(params.ambient,) * 3, seed=params.seed + i))
-    srgb = linear_to_srgb_fast(res.linear) * np.float32(255.0)
-    if params.noise_sigma > 0:
-        rng = np.random.default_rng([params.seed, i, 7])
-        srgb = srgb + rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(params.noise_sigma)
-    rgb = np.clip(np.rint(srgb), 0, 255).astype(np.uint8)
-    alpha = res.coverage[: len(actor)].sum(axis=0).clip(0, 1).astype(np.float32)
+    rgb, alpha, res = shoot(suit_meshes(body, rest, suit, ao), rooms, plan, params)
     labels = np.full(res.object.shape, -2, np.int8)
     hit = res.object == 0
     if hit.any():

@@ -113,14 +113,10 @@ def room_meshes(room: Room) -> list[Mesh]:
     ]
 
 
-@task(version=1)
-def render_frame(body: BodyFrame, rest: RestBody, clothing: Clothing, room: Room, plan: SequencePlan,
-                 params: RenderFrameParams) -> SynthFrame:
-    """Render the actor in the room under the frame's lights, with ambient occlusion, 4x AA and noise."""
+def shoot(actor: list[Mesh], rooms: list[Mesh], plan: SequencePlan, params: RenderFrameParams):
+    """Render `actor` meshes in `rooms` under the frame's lights and camera, with sensor noise:
+    (rgb (H, W, 3) uint8, actor alpha (H, W) float32, the RenderResult)."""
     i = params.frame
-    rooms = room_meshes(room)
-    ao = ambient_occlusion(body.vertices, body.normals, [Mesh(body.vertices, rest.faces, albedo=clothing.albedo), rooms[0]], params.ao)
-    actor = actor_meshes(body, rest, clothing, ao)
     lights = [PointLight(plan.light_pos[i, j], plan.light_rgb[i, j]) for j in range(plan.light_pos.shape[1])]
     view = View(plan.K[i], plan.R[i], plan.t[i], params.width, params.height)
     res = render(actor + rooms, lights, view, RenderParams(spp=params.spp, ambient=(params.ambient,) * 3, seed=params.seed + i))
@@ -130,6 +126,16 @@ def render_frame(body: BodyFrame, rest: RestBody, clothing: Clothing, room: Room
         srgb = srgb + rng.standard_normal(srgb.shape, dtype=np.float32) * np.float32(params.noise_sigma)
     rgb = np.clip(np.rint(srgb), 0, 255).astype(np.uint8)
     alpha = res.coverage[: len(actor)].sum(axis=0).clip(0, 1).astype(np.float32)
+    return rgb, alpha, res
+
+
+@task(version=1)
+def render_frame(body: BodyFrame, rest: RestBody, clothing: Clothing, room: Room, plan: SequencePlan,
+                 params: RenderFrameParams) -> SynthFrame:
+    """Render the actor in the room under the frame's lights, with ambient occlusion, 4x AA and noise."""
+    rooms = room_meshes(room)
+    ao = ambient_occlusion(body.vertices, body.normals, [Mesh(body.vertices, rest.faces, albedo=clothing.albedo), rooms[0]], params.ao)
+    rgb, alpha, res = shoot(actor_meshes(body, rest, clothing, ao), rooms, plan, params)
     return SynthFrame(rgb=rgb, mask=alpha >= 0.5, alpha=alpha, depth=res.depth)
 
 
