@@ -211,7 +211,8 @@ def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, floa
 
 def bench_markers() -> dict[str, float]:
     """The per-frame marker pipeline once trained, on one core (OpenCV one thread), on a
-    640x360 marker-suit frame: graph cut (previous mask and frame given), detection, Feature
+    640x360 marker-suit frame: graph cut as markers_test configures it (static camera: no
+    flow; the cut at half resolution), detection, Feature
     Context + HOG, descriptor, RVM prediction with 512 relevance vectors:
     markers.fps_640x360 (and the parts in ms)."""
     import cv2
@@ -240,7 +241,10 @@ def bench_markers() -> dict[str, float]:
              for i in (1, 2)]
     a, b = shots
     colours = learn_colours([a.rgb], [a.labels], LearnColourParams())
-    pri = learn_priors([a.rgb], [a.mask], PriorParams(), [b.rgb])
+    from flows import sequences
+
+    seg = sequences.load("markers_test", Path(__file__).resolve().parents[1] / "sequences").spec.segment
+    pri = learn_priors([a.rgb], [a.mask], PriorParams(scale=seg.scale), [b.rgb] if seg.camera == "moving" else None)
     rng = np.random.default_rng(0)
     cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32) / 90, hog=rng.random((100, 36)).astype(np.float32) / 6)
     model = RvmModel(basis=rng.random((512, 304)).astype(np.float32) / 50, weights=rng.normal(size=(513, V)).astype(np.float32),
@@ -252,7 +256,8 @@ def bench_markers() -> dict[str, float]:
     try:
         for _ in range(5):
             t0 = time.perf_counter()
-            mask = segment_frame(b.rgb, pri, GraphCutParams(), a.mask, a.mask, a.rgb)
+            mask = segment_frame(b.rgb, pri, GraphCutParams(scale=seg.scale), a.mask, a.mask,
+                                 a.rgb if seg.camera == "moving" else None)
             t1 = time.perf_counter()
             mk = detect_markers(b.rgb, mask, colours, DetectParams())
             t2 = time.perf_counter()

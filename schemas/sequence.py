@@ -100,6 +100,15 @@ class MarkerSpec(_Model):
     train: str | None = Field(default=None, pattern=NAME_PATTERN)
 
 
+class SegmentSpec(_Model):
+    """How the actor's silhouette is cut. `camera: static` drops the optical-flow motion term
+    (a tripod shot gains nothing from it and it is most of a frame's cost); `scale` solves
+    the cut at that fraction of the resolution (0.5: 4x fewer pixels, for real-time use)."""
+
+    camera: Literal["moving", "static"] = "moving"
+    scale: float = Field(default=1.0, gt=0, le=1)
+
+
 class SequenceSpec(_Model):
     name: str = Field(pattern=NAME_PATTERN)
     description: str = ""
@@ -111,6 +120,7 @@ class SequenceSpec(_Model):
         default=None, description="folder of ground-truth mask PNGs (nonzero = actor), one per frame in file-name order, for eval"
     )
     edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
+    segment: SegmentSpec = SegmentSpec()
     markers: MarkerSpec | None = Field(default=None, description="marker-suit pose estimation (`reclothe markers ...`)")
 
     @field_validator("edits")

@@ -52,6 +52,20 @@ def test_segments_a_moved_actor_from_one_keyframe():
     assert mask_iou(got, m1) > 0.95
 
 
+def test_reduced_resolution_cut_matches_full_resolution_and_checks_the_priors_scale():
+    f0, m0 = scene(60, 0, w=192, h=144)
+    f1, m1 = scene(70, 1, w=192, h=144)
+    full = segment_frame(f1, learn_priors([f0], [m0], PriorParams()), GraphCutParams(), m0, m0)
+    pri = learn_priors([f0], [m0], PriorParams(scale=0.5))
+    assert pri.scale == 0.5
+    half = segment_frame(f1, pri, GraphCutParams(scale=0.5), m0, m0)
+    assert half.shape == m1.shape and half.dtype == bool  # back at the frame's resolution
+    # a 24x48 px blob: half resolution loses about a pixel of its outline
+    assert mask_iou(full, m1) > 0.95 and mask_iou(half, m1) > 0.9 and mask_iou(half, full) > 0.9
+    with pytest.raises(InputError, match="scale 0.5.*scale 1.0"):
+        segment_frame(f1, pri, GraphCutParams(), m0, m0)
+
+
 def test_pairwise_term_removes_speckle():
     f0, m0 = scene(30, 0)
     f1, m1 = scene(60, 1, speckle=0.02)
@@ -144,6 +158,24 @@ def test_segment_stage_keyframe_edits_recompute_only_their_chains(tmp_path, stor
     assert "segment/keyframe/000010" in ran
     assert not any(n in ran for n in ("segment/mask/000001", "segment/mask/000004", "segment/priors/000000-000005"))
     assert {"segment/mask/000006", "segment/mask/000011"} <= ran
+
+
+@pytest.mark.body
+def test_static_camera_spec_drops_the_motion_inputs_and_sets_the_scale(tmp_path, store):
+    from flows import sequences
+
+    d = tmp_path / "sequences"
+    d.mkdir()
+    spec = "name: s\nsource: {kind: synthetic, recipe: yoga, params: {frames: 4, width: 64, height: 36, spp: 1, truth_keyframes: 1}}\n"
+    (d / "s.yaml").write_text(spec + "segment: {camera: static, scale: 0.5}\n")
+    (d / "m.yaml").write_text(spec.replace("name: s", "name: m"))
+    nodes = {name: run_seq(sequences.load(name, d), store)[0].graph.nodes for name in ("s", "m")}
+    static = nodes["s"]["segment/mask/000001"]
+    assert "prev_frame" not in static.inputs and static.params.scale == 0.5
+    assert "neighbours" not in nodes["s"]["segment/priors/000000"].inputs
+    assert nodes["s"]["segment/priors/000000"].params.scale == 0.5
+    moving = nodes["m"]["segment/mask/000001"]
+    assert "prev_frame" in moving.inputs and moving.params.scale == 1.0
 
 
 @pytest.mark.body

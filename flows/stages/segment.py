@@ -59,6 +59,9 @@ def build(ctx: Context) -> bool:
         return False
     order = sorted(keys)
     present = set(indices)
+    spec = seq.spec.segment
+    moving = spec.camera == "moving"
+    gc_params = GraphCutParams(scale=spec.scale)
 
     def neighbour(k: int) -> int | None:  # the frame the residual-motion table learns against
         return k + 1 if k + 1 in present else (k - 1 if k - 1 in present else None)
@@ -76,20 +79,20 @@ def build(ctx: Context) -> bool:
             consecutive = (False, *(b == a + 1 for a, b in zip(used, used[1:])))
             inputs = {"frames": [frames[u] for u in used], "masks": [keys[u] for u in used]}
             near = [neighbour(u) for u in used]
-            if all(n is not None for n in near):
+            if moving and all(n is not None for n in near):
                 inputs["neighbours"] = [frames[n] for n in near]
             node = ctx.add(Node(
                 f"segment/priors/{'-'.join(f'{u:06d}' for u in used)}", learn_priors, STAGE,
-                inputs=inputs, params=PriorParams(consecutive=consecutive),
+                inputs=inputs, params=PriorParams(consecutive=consecutive, scale=spec.scale),
             ))
             priors[used] = Out(node.id)
         prev2, prev = masks[k], masks[k]
         for before, f in zip(chain, chain[1:]):
+            inputs = {"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2}
+            if moving:
+                inputs["prev_frame"] = frames[before]
             node = ctx.add(Node(
-                f"segment/mask/{f:06d}", segment_frame, STAGE,
-                inputs={"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2,
-                        "prev_frame": frames[before]},
-                params=GraphCutParams(), frame=f,
+                f"segment/mask/{f:06d}", segment_frame, STAGE, inputs=inputs, params=gc_params, frame=f,
             ))
             masks[f] = Out(node.id)
             prev2, prev = prev, masks[f]

@@ -137,18 +137,18 @@ def hog_cells(frame: np.ndarray, mask: np.ndarray, params: HogParams) -> np.ndar
     grey *= mask[y0:y1, x0:x1]
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_CONSTANT)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_CONSTANT)
-    mag = np.hypot(gx, gy)
+    mag, ang = cv2.cartToPolar(gx, gy)  # angle in [0, 2 pi)
     B, G = params.bins, params.grid
-    oc = (np.arctan2(gy, gx) % (2 * np.pi)) / (2 * np.pi) * B - 0.5
-    o0 = np.floor(oc).astype(np.int64)
-    fo = oc - o0
     cy = np.clip(((np.arange(y0, y1) - by) * G) // bh, 0, G - 1)
     cx = np.clip(((np.arange(x0, x1) - bx) * G) // bw, 0, G - 1)
-    cell = (cy[:, None] * G + cx[None, :]).ravel()
-    hist = np.zeros(G * G * B, np.float64)
-    m = mag.ravel()
-    for do, wo in ((0, 1 - fo.ravel()), (1, fo.ravel())):
-        np.add.at(hist, cell * B + (o0.ravel() + do) % B, m * wo)
+    on = mag > 0  # only the silhouette's pixels and its outline carry gradients
+    cell = (cy[:, None] * G + cx[None, :])[on]
+    m = mag[on].astype(np.float64)
+    oc = ang[on].astype(np.float64) / (2 * np.pi) * B - 0.5
+    o0 = np.floor(oc).astype(np.int64)
+    fo = oc - o0
+    hist = np.bincount(cell * B + o0 % B, m * (1 - fo), minlength=G * G * B)
+    hist += np.bincount(cell * B + (o0 + 1) % B, m * fo, minlength=G * G * B)
     hist = hist.reshape(G * G, B)
     n = np.linalg.norm(hist, axis=1, keepdims=True)
     return np.divide(hist, n, out=np.zeros_like(hist), where=n > 0).astype(np.float32)

@@ -71,3 +71,26 @@ def features(frame: np.ndarray, params: FeatureParams) -> Features:
     right = diff((h[:, 1:], s[:, 1:]), (h[:, :-1], s[:, :-1]))
     down = diff((h[1:], s[1:]), (h[:-1], s[:-1]))
     return Features(colour=colour, grad=gxb * params.grad_bins + gyb, gmag=gmag, diff_right=right, diff_down=down)
+
+
+def rescale_image(image: np.ndarray, scale: float) -> np.ndarray:
+    """`image` (H, W, ...) resized by `scale` with area averaging (unchanged at 1)."""
+    if scale == 1.0:
+        return image
+    h, w = image.shape[:2]
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def rescale_mask(mask: np.ndarray, scale: float) -> np.ndarray:
+    """(H, W) bool mask resized by `scale`: a pixel is foreground when most of its area is."""
+    if scale == 1.0:
+        return mask
+    return rescale_image(mask.astype(np.float32), scale) > 0.5
+
+
+def upsample_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A mask solved at reduced resolution back to (H, W) = `shape`, with bilinear edges."""
+    if mask.shape == shape:
+        return mask
+    return cv2.resize(mask.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR) > 0.5

@@ -17,7 +17,7 @@ from pydantic import Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
-from tasks.segment.features import FeatureParams, features
+from tasks.segment.features import FeatureParams, features, rescale_image, rescale_mask, upsample_mask
 from tasks.segment.motion import MotionParams, frame_motion, residual_bins, warp_mask
 from tasks.segment.priors import Priors
 
@@ -54,6 +54,13 @@ class GraphCutParams(TaskParams):
             "solve only inside the previous mask's box grown by this many ROI margins (0: the whole "
             "frame); beyond it foreground would cost sigma_roi * (crop - 1) per pixel or more, so "
             "those pixels are background - and a 1080p cut costs a fraction"
+        ),
+    )
+    scale: float = Field(
+        default=1.0, gt=0, le=1,
+        description=(
+            "solve at this fraction of the frame's resolution and upsample the mask (the priors "
+            "must be learned at the same scale): 0.5 is 4x fewer pixels, for real-time use"
         ),
     )
     keep_connected: bool = Field(
@@ -108,10 +115,24 @@ def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
     for name, m in (("prev", prev), ("prev2", prev2)):
         if m is not None and (m.shape != (H, W) or m.dtype != bool):
             raise InputError(f"{name} must be an (H, W) = ({H}, {W}) bool mask, got {m.shape} {m.dtype}")
+    if prev_frame is not None and prev_frame.shape != frame.shape:
+        raise InputError(f"prev_frame must have the frame's shape {frame.shape}, got {prev_frame.shape}")
+    if abs(priors.scale - params.scale) > 1e-9:
+        raise InputError(f"the priors were learned at scale {priors.scale}, the graph cut runs at scale {params.scale}: they must match")
+    if params.scale != 1.0:
+        s = params.scale
+        frame = rescale_image(frame, s)
+        prev, prev2 = (rescale_mask(m, s) if m is not None else None for m in (prev, prev2))
+        prev_frame = rescale_image(prev_frame, s) if prev_frame is not None else None
+        return upsample_mask(_segment(frame, priors, params, prev, prev2, prev_frame), (H, W))
+    return _segment(frame, priors, params, prev, prev2, prev_frame)
+
+
+def _segment(frame: np.ndarray, priors: Priors, params: GraphCutParams, prev: np.ndarray | None,
+             prev2: np.ndarray | None, prev_frame: np.ndarray | None) -> np.ndarray:
+    H, W = frame.shape[:2]
     residual = None
     if prev_frame is not None:
-        if prev_frame.shape != frame.shape:
-            raise InputError(f"prev_frame must have the frame's shape {frame.shape}, got {prev_frame.shape}")
         mo = frame_motion(frame, prev_frame, prev, params.motion)
         residual = mo.residual
         # the labels a pixel had a frame ago are those where it came from; prev2 is carried

@@ -31,7 +31,7 @@ from pydantic import Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
-from tasks.segment.features import FeatureParams, Features, features
+from tasks.segment.features import FeatureParams, Features, features, rescale_image, rescale_mask
 from tasks.segment.motion import MotionParams, frame_motion, residual_bins
 
 
@@ -47,6 +47,10 @@ class PriorParams(TaskParams):
             "mask's height around the mask (0: the whole frame); the pixels near the actor are the ones a cut must tell apart"
         ),
     )
+    scale: float = Field(
+        default=1.0, gt=0, le=1,
+        description="learn at this fraction of the frames' resolution (must match GraphCutParams.scale; the features are scale-dependent)",
+    )
     consecutive: tuple[bool, ...] = Field(
         default=(), description="per training frame: does it directly follow the previous one (for M and T); empty: none does"
     )
@@ -58,7 +62,8 @@ class Priors:
     colour (2, C); grad (2, G2); gmag_temporal (2, 2, G) [now, before, bin];
     labels_temporal (2, 2, 2) [now, before, before-before]; pair_cut (D,) the cost of
     cutting between neighbours with difference bin d (>= 0); motion (2, R) residual-motion
-    bins (all zeros when no neighbouring frames were given); counts: frames, pairs used."""
+    bins (all zeros when no neighbouring frames were given); counts: frames, pairs used; the
+    resolution scale the tables were learned at."""
 
     colour: np.ndarray
     grad: np.ndarray
@@ -68,6 +73,7 @@ class Priors:
     motion: np.ndarray
     frames: int
     pairs: int
+    scale: float = 1.0
 
 
 def _nll(counts: np.ndarray, laplace: float, axis: int = -1) -> np.ndarray:
@@ -89,6 +95,13 @@ def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], params: Prio
         raise InputError(f"frames, masks and params.consecutive must have one entry each, got {len(frames)}, {len(masks)}, {len(consecutive)}")
     if neighbours is not None and len(neighbours) != len(frames):
         raise InputError(f"neighbours must have one frame per keyframe, got {len(neighbours)} for {len(frames)} keyframes")
+    for i, (f, m) in enumerate(zip(frames, masks)):
+        if m.shape != f.shape[:2] or m.dtype != bool:
+            raise InputError(f"mask {i} must be (H, W) bool matching its frame {f.shape[:2]}, got {m.shape} {m.dtype}")
+    if params.scale != 1.0:
+        masks = [rescale_mask(m, params.scale) for m in masks]
+        frames = [rescale_image(f, params.scale) for f in frames]
+        neighbours = [rescale_image(f, params.scale) for f in neighbours] if neighbours is not None else None
     fp = params.features
     C = fp.hue_bins * fp.sat_bins * fp.val_bins
     G2, G, D = fp.grad_bins**2, fp.grad_bins, fp.diff_bins**2
@@ -99,8 +112,6 @@ def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], params: Prio
     tl = np.zeros((2, 2, 2))
     feats: list[Features] = []
     for i, (f, m) in enumerate(zip(frames, masks)):
-        if m.shape != f.shape[:2] or m.dtype != bool:
-            raise InputError(f"mask {i} must be (H, W) bool matching its frame {f.shape[:2]}, got {m.shape} {m.dtype}")
         ft = features(f, fp)
         feats.append(ft)
         lab = m.astype(np.int64)
@@ -160,5 +171,5 @@ def learn_priors(frames: list[np.ndarray], masks: list[np.ndarray], params: Prio
         colour=_nll(colour, params.laplace), grad=_nll(grad, params.laplace),
         gmag_temporal=gm_e, labels_temporal=tl_e.astype(np.float32), pair_cut=pair_cut,
         motion=_nll(motion, params.laplace) if neighbours is not None else np.zeros((2, R), np.float32),
-        frames=len(frames), pairs=pairs,
+        frames=len(frames), pairs=pairs, scale=params.scale,
     )
