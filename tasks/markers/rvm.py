@@ -6,9 +6,9 @@ The basis is the S descriptors Xb (U, S) chosen by k-means over the training des
 exp(-||x - xb||^2 / (2 w^2)) with w the median distance between basis descriptors times
 `width`. The weights Xf (V, S + 1) get a zero-mean Gaussian prior with one precision
 alpha_s per basis function *shared by all V outputs*, and the noise one precision beta,
-maximising the marginal likelihood with Tipping & Faul's sequential algorithm (see
-`fit_weights`); a basis whose alpha goes to infinity leaves the model (its weights are
-zero), what stays are the relevance vectors. With Sigma = (beta Phi^T Phi + diag(alpha))^-1
+maximising the marginal likelihood with Tipping & Faul's (2003) sequential algorithm
+(`fit_weights`: one basis in, out or re-estimated per step, by rank-one updates); a basis
+whose alpha goes to infinity leaves the model (its weights are zero), what stays are the relevance vectors. With Sigma = (beta Phi^T Phi + diag(alpha))^-1
 the weights are Mu = beta Sigma Phi^T Y, and beta = V (n - sum gamma) / ||Y - Phi Mu||^2
 with gamma_s = 1 - alpha_s Sigma_ss. Targets are centred and scaled per output first.
 """
@@ -28,9 +28,13 @@ from schemas.task import task
 class RvmParams(TaskParams):
     basis: int = Field(default=512, ge=2, description="S, basis descriptors picked by k-means (thesis: 512, 768, 1024, 1500)")
     width: float = Field(default=0.5, gt=0, description="kernel width in median basis distances")
+    beta_every: int = Field(default=5, ge=1, description="re-estimate the noise precision every this many steps")
     iterations: int = Field(default=5000, ge=1, description="most add / re-estimate / delete steps")
     adds_per_step: int = Field(default=8, ge=1, description="basis functions a step may add at once (1: Tipping & Faul exactly)")
-    tol: float = Field(default=1e-3, gt=0, description="stop when the best step gains less log marginal likelihood (nats, x2) than this")
+    tol: float = Field(
+        default=1e-3, gt=0,
+        description="stop when the best step gains less log marginal likelihood (x2) than this per training example",
+    )
     seed: int = 0
 
 
@@ -75,6 +79,98 @@ def _ell(alpha: np.ndarray, s: np.ndarray, qq: np.ndarray, V: int) -> np.ndarray
     return V * np.log(alpha / (alpha + s)) + qq / (alpha + s)
 
 
+class _Model:
+    """The sequential algorithm's state for active bases `k` (M,): Sigma (M, M), Mu (M, V),
+    and for every basis S (B,), Q (B, V) (Tipping & Faul's "big" S_m, Q_m, own contribution
+    included). `full()` computes them from the Gram matrices; add / delete / re-estimate
+    change them by the rank-one updates of Tipping & Faul (2003, Appendix A) in O(B M + B V)
+    instead of O(B M^2)."""
+
+    def __init__(self, G: np.ndarray, pty: np.ndarray, alpha: np.ndarray, beta: float):
+        self.G, self.pty, self.alpha, self.beta = G, pty, alpha, beta
+        self.full()
+
+    def full(self) -> None:
+        from scipy.linalg import cho_factor, cho_solve
+
+        G, b = self.G, self.beta
+        self.k = np.flatnonzero(np.isfinite(self.alpha))
+        k = self.k
+        H = b * G[np.ix_(k, k)] + np.diag(self.alpha[k])
+        try:
+            self.sigma = cho_solve(cho_factor(H, lower=True, check_finite=False), np.eye(len(k)), check_finite=False)
+        except np.linalg.LinAlgError:
+            self.sigma = np.linalg.pinv(H)
+        self.mu = b * self.sigma @ self.pty[k]
+        Gk = G[:, k]
+        self.S = b * np.diag(G) - b * b * np.einsum("ij,ij->i", Gk @ self.sigma, Gk)
+        self.Q = b * self.pty - b * Gk @ self.mu
+
+    def position(self, i: int) -> int:
+        return int(np.searchsorted(self.k, i))
+
+    def reestimate(self, i: int, new_alpha: float) -> None:
+        if new_alpha == self.alpha[i]:
+            return
+        j = self.position(i)
+        sj = self.sigma[:, j].copy()
+        denom = sj[j] + 1.0 / (new_alpha - self.alpha[i])
+        if not sj[j] > 0 or denom == 0:  # rounding has drifted the state: start afresh
+            self.alpha[i] = new_alpha
+            return self.full()
+        kappa = 1.0 / denom
+        mj = self.mu[j].copy()
+        self.sigma -= kappa * np.outer(sj, sj)
+        self.mu -= kappa * np.outer(sj, mj)
+        e = self.beta * (self.G[:, self.k] @ sj)
+        self.S += kappa * e * e
+        self.Q += kappa * np.outer(e, mj)
+        self.alpha[i] = new_alpha
+
+    def add(self, i: int, new_alpha: float) -> None:
+        b = self.beta
+        if not new_alpha + self.S[i] > 0:
+            self.alpha[i] = new_alpha
+            return self.full()
+        s_ii = 1.0 / (new_alpha + self.S[i])
+        mu_i = s_ii * self.Q[i]
+        c = b * self.G[self.k, i]
+        t = self.sigma @ c
+        e = b * self.G[:, i] - b * (self.G[:, self.k] @ t)
+        j = self.position(i)
+        M = len(self.k)
+        sigma = np.empty((M + 1, M + 1))
+        rest = np.r_[0:j, j + 1 : M + 1]
+        sigma[np.ix_(rest, rest)] = self.sigma + s_ii * np.outer(t, t)
+        sigma[j, rest] = sigma[rest, j] = -s_ii * t
+        sigma[j, j] = s_ii
+        mu = np.empty((M + 1, self.mu.shape[1]))
+        mu[rest] = self.mu - np.outer(t, mu_i)
+        mu[j] = mu_i
+        self.sigma, self.mu = sigma, mu
+        self.S -= s_ii * e * e
+        self.Q -= np.outer(e, mu_i)
+        self.k = np.insert(self.k, j, i)
+        self.alpha[i] = new_alpha
+
+    def delete(self, i: int) -> None:
+        j = self.position(i)
+        sj = self.sigma[:, j].copy()
+        if not sj[j] > 0:
+            self.alpha[i] = np.inf
+            return self.full()
+        mj = self.mu[j].copy()
+        e = self.beta * (self.G[:, self.k] @ sj)
+        self.S += e * e / sj[j]
+        self.Q += np.outer(e, mj) / sj[j]
+        sigma = self.sigma - np.outer(sj, sj) / sj[j]
+        mu = self.mu - np.outer(sj, mj) / sj[j]
+        keep = np.r_[0:j, j + 1 : len(self.k)]
+        self.sigma, self.mu = sigma[np.ix_(keep, keep)], mu[keep]
+        self.k = self.k[keep]
+        self.alpha[i] = np.inf
+
+
 def fit_weights(phi: np.ndarray, y: np.ndarray, params: RvmParams) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, int]:
     """Sparse Bayesian fit on design `phi` (n, B) and targets `y` (n, V): (weights (B, V) with
     pruned rows zero, alpha (B,) (inf: pruned), beta, kept (B,) bool, iterations).
@@ -82,79 +178,84 @@ def fit_weights(phi: np.ndarray, y: np.ndarray, params: RvmParams) -> tuple[np.n
     Tipping & Faul's (2003) sequential algorithm, for V outputs sharing each alpha: every
     step computes each basis' sparsity s and quality q (its own contribution removed), whose
     marginal likelihood is best at alpha = V s^2 / (q.q - V s), or at infinity when
-    q.q <= V s; it takes the one add, re-estimate or delete that gains the most, and
-    re-estimates beta. The last column of `phi` (the bias) starts in the model."""
+    q.q <= V s; it takes the one add, re-estimate or delete that gains the most (an add may
+    take the next `adds_per_step - 1` best additions with it, each re-checked against the
+    model the ones before it made) and applies it as a rank-one update (`_Model`). Beta is
+    re-estimated every `beta_every` steps, and always before stopping: it stops when no step
+    gains more than `tol` per training example and no deletion gains at all. The last column of `phi` (the bias) starts
+    in the model and stays."""
     n, B = phi.shape
     V = y.shape[1]
-    ptp, pty = phi.T @ phi, phi.T @ y
-    dg = np.diag(ptp).copy()
+    G, pty, yy = phi.T @ phi, phi.T @ y, float((y**2).sum())
+    dg = np.diag(G).copy()
     beta = 1.0 / max(1e-6, 0.1 * float(y.var()))
     alpha = np.full(B, np.inf)
     S0, Q0 = beta * dg[-1], beta * pty[-1]
     alpha[-1] = max(1e-6, V * S0**2 / max((Q0**2).sum() - V * S0, 1e-12))
-    mu = np.zeros((B, V))
+    st = _Model(G, pty, alpha, beta)
     excluded = np.zeros(B, bool)
-    it = 0
+    tol = params.tol * n  # a relative tolerance: the log likelihood grows with the examples
+    it, last_beta, stale = 0, 0, False
     for it in range(1, params.iterations + 1):
-        k = np.flatnonzero(np.isfinite(alpha))
-        H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
-        sigma = np.linalg.inv(H)
-        m = beta * sigma @ pty[k]
-        if it % 5 == 1:  # beta every few steps (each change moves every s and q)
-            resid = float(((y - phi[:, k] @ m) ** 2).sum())
-            gamma = 1 - alpha[k] * np.diag(sigma)
-            beta = V * max(n - gamma.sum(), 1e-6) / max(resid, 1e-30)
-            H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
-            sigma = np.linalg.inv(H)
-            m = beta * sigma @ pty[k]
-        pk = ptp[:, k]
-        ps = pk @ sigma
-        S = beta * dg - beta**2 * np.einsum("ij,ij->i", ps, pk)
-        Q = beta * pty - beta**2 * ps @ pty[k]
+        if stale or it - last_beta >= params.beta_every or it == 1:
+            last_beta, stale = it, False
+            k = st.k
+            gamma = 1 - alpha[k] * np.diag(st.sigma)
+            resid = yy - 2 * float((st.mu * pty[k]).sum()) + float((st.mu * (G[np.ix_(k, k)] @ st.mu)).sum())
+            st.beta = V * max(n - float(gamma.sum()), 1e-6) / max(resid, 1e-30 * yy)
+            st.full()
         act = np.isfinite(alpha)
+        S, Q = st.S, st.Q
         s_i, q_i = S.copy(), Q.copy()
         a = alpha[act]
         f = a / np.maximum(a - S[act], 1e-12)
         s_i[act], q_i[act] = f * S[act], f[:, None] * Q[act]
-        # s > 0 in exact arithmetic; a basis whose s rounds to ~0 or below is numerically
-        # explained by the others already (wide kernels are nearly collinear): keep it out
-        bad = ~(s_i > 1e-9 * beta * dg)
+        bad = ~(s_i > 1e-9 * st.beta * dg)
         s_i[bad] = 1.0
         qq = (q_i**2).sum(axis=1)
         theta = np.where(bad, -1.0, qq - V * s_i)
         best = np.full(B, np.inf)
-        best[theta > 0] = V * s_i[theta > 0] ** 2 / theta[theta > 0]
+        pos = theta > 0
+        best[pos] = V * s_i[pos] ** 2 / theta[pos]
         gain = np.full(B, -np.inf)
-        add = ~act & (theta > 0) & ~excluded
+        add = ~act & pos & ~excluded
         gain[add] = _ell(best[add], s_i[add], qq[add], V)
-        re = act & (theta > 0)
+        re = act & pos
         gain[re] = _ell(best[re], s_i[re], qq[re], V) - _ell(alpha[re], s_i[re], qq[re], V)
-        de = act & (theta <= 0)
-        de[-1] = False  # the bias stays
+        de = act & ~pos
+        de[-1] = False
         gain[de] = np.where(bad[de], 1e300, -_ell(alpha[de], s_i[de], qq[de], V))
         i = int(np.argmax(gain))
-        mu[:] = 0
-        mu[k] = m
-        if not np.isfinite(gain[i]) or gain[i] < params.tol:
-            break
-        if re[i]:
-            # re-estimation is safe in parallel (it moves no basis in or out): all at once
-            alpha[re] = best[re]
+        if de.any() and gain[i] < tol:
+            # deletions first, however small their gain (SparseBayes' "priority deletion"):
+            # a basis the others explain costs prediction time and adds nothing
+            j = np.flatnonzero(de)[int(np.argmax(gain[de]))]
+            if gain[j] > 0:
+                i = int(j)
+        if not np.isfinite(gain[i]) or gain[i] < tol and not (de[i] and gain[i] > 0):
+            if last_beta == it:
+                break  # converged for the noise level just estimated
+            stale = True  # the model changed since beta was estimated: estimate it, then look again
             continue
-        if act[i] and bad[i]:
-            excluded[i] = True  # numerically redundant: never re-added (it would cycle)
-        alpha[i] = best[i] if theta[i] > 0 else np.inf
-        if add[i] and params.adds_per_step > 1:
-            # the next best additions too (their gains were computed against the same model:
-            # an approximation that later re-estimates and deletions correct)
-            more = np.flatnonzero(add & (gain > params.tol))
-            more = more[np.argsort(-gain[more])][1 : params.adds_per_step]
-            alpha[more] = best[more]
-    k = np.flatnonzero(np.isfinite(alpha))
-    H = beta * ptp[np.ix_(k, k)] + np.diag(alpha[k])
-    mu[:] = 0
-    mu[k] = np.linalg.solve(H, beta * pty[k])
-    return mu, alpha, beta, np.isfinite(alpha), it
+        if re[i]:
+            st.reestimate(i, best[i])
+            continue
+        if de[i]:
+            if bad[i]:
+                excluded[i] = True
+            st.delete(i)
+            continue
+        st.add(i, best[i])
+        if params.adds_per_step > 1:
+            more = np.flatnonzero(add & (gain > tol))
+            for m in more[np.argsort(-gain[more])][1 : params.adds_per_step]:
+                s_m, qq_m = st.S[m], float((st.Q[m] ** 2).sum())  # refreshed by the adds before it
+                if s_m > 1e-9 * st.beta * dg[m] and qq_m > V * s_m:
+                    st.add(int(m), V * s_m**2 / (qq_m - V * s_m))
+    st.full()
+    mu = np.zeros((B, V))
+    mu[st.k] = st.mu
+    return mu, alpha, st.beta, np.isfinite(alpha), it
 
 
 @task(version=1)
