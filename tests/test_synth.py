@@ -180,7 +180,32 @@ def test_random_motion_is_seeded_varied_and_within_the_joint_limits():
     assert np.array_equal(a.rotvecs, b.rotvecs) and not np.array_equal(a.rotvecs, c.rotvecs)
     assert within_limits(a.rotvecs)[:, 1:].mean() > 0.99  # keys are clamped; slerp between them stays (almost) inside
     # poses change over the sequence (a new random key every 0.4 s), continuously between keys
+    from tasks.body.joints import MAJOR_JOINTS
+
     r = a.rotvecs[:, 1:]
-    assert (r.std(axis=0).max(axis=1) > 0.1).mean() > 0.8  # most joints move
+    limbs = [i - 1 for i, n in enumerate(MAJOR_JOINTS) if i > 0 and not n.startswith("spine")]  # the spine bends as a whole
+    assert (r[:, limbs].std(axis=0).max(axis=1) > 0.04).mean() > 0.8  # most joints move (jitter: up to 10°)
     d1, d4 = np.abs(r[1:] - r[:-1]).mean(), np.abs(r[4:] - r[:-4]).mean()
     assert d1 < 0.6 * d4
+
+
+def test_random_motion_bends_the_spine_as_a_whole():
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.synth.recipes import markers, motion_keys
+
+    sp = [MAJOR_JOINTS.index(n) for n in MAJOR_JOINTS if n.startswith("spine")]
+    for spine in ("shared", "independent"):
+        p = markers(frames=10, random_motion={"presets": ("t_pose",), "spine": spine, "jitter_deg": 20.0, "seed": 3})
+        keys, _, _ = motion_keys(p, 2.0)
+        rv = np.stack([r for _, r in keys])[:, sp].astype(np.float64)  # t_pose: the spine's own rotation is zero
+        angles = np.degrees(np.linalg.norm(rv, axis=-1))
+        if spine == "shared":
+            # one rotation about one axis, split evenly: every vertebra the same, a fifth of the bend each
+            assert np.allclose(rv, rv[:, :1], atol=1e-6)
+            assert angles.max() <= 20.0 / len(sp) + 1e-3
+            total = Rotation.from_rotvec(rv[:, 0] * len(sp)).magnitude()
+            assert np.degrees(total).max() > 8.0  # it does bend
+        else:
+            assert not np.allclose(rv, rv[:, :1], atol=1e-3) and angles.max() > 20.0 / len(sp)

@@ -4,6 +4,7 @@ they expand to, frame by frame."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -44,12 +45,18 @@ class RandomMotion(_M):
     """Varied poses for training: every `every_s` seconds a random preset of the library
     (or of `presets`), turned by a random yaw in `yaw_deg`, each joint rotated further by a
     random rotation of up to `jitter_deg` (root excluded), all clamped to the joint limits;
-    seeded by `seed`. Replaces `motion`."""
+    seeded by `seed`. Replaces `motion`.
+
+    With `spine: shared` the five spine joints get one random rotation (of up to
+    `jitter_deg`, about one axis) split evenly between them, so the torso bends as a whole as
+    a real spine does; independent 20° rotations of every vertebra twisted the torso by up to
+    ~100° against the pelvis in poses no one makes, which no image can tell apart."""
 
     every_s: float = Field(default=0.4, gt=0)
     presets: tuple[str, ...] = ()
     yaw_deg: tuple[float, float] = (-180.0, 180.0)
-    jitter_deg: float = Field(default=20.0, ge=0)
+    jitter_deg: float = Field(default=10.0, ge=0)
+    spine: Literal["shared", "independent"] = "shared"
     seed: int = 0
 
 
@@ -187,7 +194,7 @@ def motion_keys(params: SynthParams, duration: float) -> tuple[list[tuple[float,
     if rm is None:
         return ([(k.t, preset(k.preset)) for k in params.motion], np.array([k.t for k in params.motion]),
                 np.array([k.yaw_deg for k in params.motion]))
-    from tasks.body.joints import clamp_to_limits
+    from tasks.body.joints import MAJOR_JOINTS, clamp_to_limits
     from tasks.synth.poses import POSES
 
     names = list(rm.presets or sorted(POSES))
@@ -201,6 +208,9 @@ def motion_keys(params: SynthParams, duration: float) -> tuple[list[tuple[float,
             axis = rng.normal(size=(J - 1, 3))
             axis /= np.linalg.norm(axis, axis=1, keepdims=True)
             ang = np.radians(rng.uniform(0, rm.jitter_deg, (J - 1, 1)))
+            if rm.spine == "shared":
+                sp = np.array([MAJOR_JOINTS.index(n) for n in MAJOR_JOINTS if n.startswith("spine")]) - 1
+                axis[sp], ang[sp] = axis[sp[0]], ang[sp[0]] / len(sp)
             jit = Rotation.from_rotvec(axis * ang)
             r[1:] = (jit * Rotation.from_rotvec(r[1:])).as_rotvec()
         keys.append((float(t), clamp_to_limits(r.astype(np.float32))))
