@@ -276,6 +276,9 @@ def test_markers_stage_trains_then_regresses_a_test_sequence_reusing_the_trainin
     # the training sequence's nodes were built into the test graph under train/ and all found cached
     assert any(n.startswith("train/markers/rvm/") for n in ctx2.graph.nodes)
     assert not any(n.startswith("train/") for n in ran)
+    # the test sequence (seed 1: other noise, room, motion) wears the very suit it was trained on
+    keys = ctx2.result.keys
+    assert keys["synth/pattern"] == keys["train/synth/pattern"] and keys["synth/room"] != keys["train/synth/room"]
     assert {f"markers/predict/{k}/S14" for k in ("markers", "baseline")} <= ran
     assert metrics["frames"] == 5 and metrics["no_pose_frames"] == 0
     assert 0 < metrics["err_deg"] < 60 and 0 < metrics["baseline_err_deg"] < 60

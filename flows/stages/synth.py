@@ -89,7 +89,9 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
                           params=PlanCameraParams(width=p.width, height=p.height)))
     pattern = suit = None
     if p.suit:  # the marker suit of thesis ch. 3 instead of clothes
-        pattern = ctx.add(Node("synth/pattern", generate_pattern, STAGE, params=PatternParams(seed=p.seed)))
+        # one printed suit for every sequence: the regressors learn *this* pattern, so a test
+        # sequence's `seed` varies its noise, room and motion, never the suit
+        pattern = ctx.add(Node("synth/pattern", generate_pattern, STAGE, params=PatternParams()))
         suit = ctx.add(Node("synth/suit", make_suit, STAGE, inputs={"rest": Out(rest.id), "pattern": Out(pattern.id)},
                             params=SuitParams(), resources={"body": BODY}))
     frames, masks, bodies, labels, renders = {}, {}, {}, {}, {}
