@@ -86,7 +86,14 @@ def _resource(spec: dict[str, Any]) -> Any:
 
 
 def _hint(hints: dict[str, Any], name: str) -> Any:
-    return hints.get(name, Any)
+    """The type an input decodes to; for an optional input (`X | None`), X."""
+    tp = hints.get(name, Any)
+    args = typing.get_args(tp)
+    if type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return rest[0]
+    return tp
 
 
 def _element(tp: Any) -> Any:

@@ -178,3 +178,22 @@ def test_a_failure_on_local_workers_stops_the_run_and_names_the_node(tmp_path):
             r.run(g)
     done = sum(1 for k in st.iter_keys() if st.manifest(k).node.startswith("toy/slow/"))
     assert done < 20
+
+
+def test_optional_inputs_decode_to_their_declared_type():
+    from dataclasses import dataclass
+
+    from flows.worker import _hint
+
+    @dataclass(frozen=True)
+    class Thing:
+        a: np.ndarray
+
+    def fn(x: Thing | None = None, y: list[Thing] | None = None, z: np.ndarray | None = None, w: int = 0) -> None: ...
+
+    import typing
+
+    hints = typing.get_type_hints(fn, localns={"Thing": Thing})
+    assert _hint(hints, "x") is Thing and _hint(hints, "y") == list[Thing] and _hint(hints, "w") is int
+    art = encode(Thing(np.arange(3)))
+    assert isinstance(decode(art, _hint(hints, "x")), Thing)  # not a bare dict of fields

@@ -297,6 +297,20 @@ def test_models_from_another_layout_are_refused_by_name():
         pose_descriptor(four_classes, cbs, DescriptorParams())
 
 
+def test_codebooks_of_another_pattern_are_refused_naming_both():
+    from tasks.markers.descriptors import Codebooks, DescriptorParams
+    from tasks.markers.pattern import PatternParams, fingerprint, generate_pattern
+    from tasks.markers.pose import FrameFeatures, pose_descriptor
+
+    a, b = generate_pattern(PatternParams(seed=0)), generate_pattern(PatternParams(seed=1))
+    assert fingerprint(a) == fingerprint(generate_pattern(PatternParams(seed=0))) != fingerprint(b)
+    cbs = Codebooks(fc=np.ones((200, 180), np.float32), hog=np.ones((100, 36), np.float32), pattern=fingerprint(a))
+    ft = FrameFeatures(fc=np.ones((5, 180), np.float32), hog=np.ones((64, 36), np.float32), bbox=np.zeros(4, np.float32), valid=True)
+    assert pose_descriptor(ft, cbs, DescriptorParams(), a).shape == (304,)
+    with pytest.raises(InputError, match=f"pattern {fingerprint(a)}.*pattern {fingerprint(b)}"):
+        pose_descriptor(ft, cbs, DescriptorParams(), b)
+
+
 def test_frames_without_markers_are_flagged_and_interpolated():
     from tasks.markers.pose import PredictParams, predict_poses
     from tasks.markers.rvm import RvmParams, train_rvm

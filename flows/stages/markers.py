@@ -71,8 +71,10 @@ def _per_frame(ctx: Context, colours: Out) -> dict[str, dict[int, Out]]:
 
 
 def _descriptors(ctx: Context, per: dict[str, dict[int, Out]], codebooks: Out, shape_cb: Out) -> None:
+    pattern = (ctx.outputs.get("synth") or {}).get("pattern")
     for i, f in per["features"].items():
-        x = ctx.add(Node(f"markers/descriptor/{i:06d}", pose_descriptor, STAGE, inputs={"features": f, "codebooks": codebooks},
+        inputs = {"features": f, "codebooks": codebooks} | ({"pattern": pattern} if pattern is not None else {})
+        x = ctx.add(Node(f"markers/descriptor/{i:06d}", pose_descriptor, STAGE, inputs=inputs,
                          params=DescriptorParams(), frame=i))
         xs = ctx.add(Node(f"markers/shape_descriptor/{i:06d}", shape_descriptor, STAGE,
                           inputs={"histograms": per["sc"][i], "codebook": shape_cb}, params=VoteParams(), frame=i))
@@ -93,8 +95,8 @@ def build_training(ctx: Context) -> dict[str, Any]:
                            params=LearnColourParams()))
     per = _per_frame(ctx, Out(colours.id))
     idx = sorted(per["features"])
-    codebooks = ctx.add(Node("markers/codebooks", learn_codebooks, STAGE, inputs={"features": [per["features"][i] for i in idx]},
-                             params=CodebooksParams()))
+    cb_inputs = {"features": [per["features"][i] for i in idx]} | ({"pattern": synth["pattern"]} if synth.get("pattern") else {})
+    codebooks = ctx.add(Node("markers/codebooks", learn_codebooks, STAGE, inputs=cb_inputs, params=CodebooksParams()))
     shape_cb = ctx.add(Node("markers/shape_codebook", learn_shape_codebook, STAGE, inputs={"histograms": [per["sc"][i] for i in idx]},
                             params=CodebookParams(size=100)))
     _descriptors(ctx, per, Out(codebooks.id), Out(shape_cb.id))

@@ -156,10 +156,12 @@ def hog_cells(frame: np.ndarray, mask: np.ndarray, params: HogParams) -> np.ndar
 
 @dataclass(frozen=True)
 class Codebooks:
-    """`fc` (N, classes * radial * angular) and `hog` (M, bins) float32 codewords."""
+    """`fc` (N, classes * radial * angular) and `hog` (M, bins) float32 codewords; `pattern`
+    the fingerprint of the marker pattern they were learned on ("" if not known)."""
 
     fc: np.ndarray
     hog: np.ndarray
+    pattern: str = ""
 
 
 class DescriptorParams(TaskParams):

@@ -36,6 +36,7 @@ from tasks.markers.descriptors import (
     vote,
 )
 from tasks.markers.detect import Markers
+from tasks.markers.pattern import Pattern, fingerprint
 from tasks.markers.rvm import RvmModel, RvmParams, predict, train_rvm
 from tasks.synth.frame import BodyFrame
 
@@ -106,16 +107,24 @@ class CodebooksParams(TaskParams):
 
 
 @task(version=1)
-def learn_codebooks(features: list[FrameFeatures], params: CodebooksParams) -> Codebooks:
-    """The N = 200 Feature Context and M = 100 HOG codewords of the training frames."""
+def learn_codebooks(features: list[FrameFeatures], params: CodebooksParams, pattern: Pattern | None = None) -> Codebooks:
+    """The N = 200 Feature Context and M = 100 HOG codewords of the training frames, marked
+    with the suit's `pattern` (its fingerprint) when given."""
     use = [f for f in features if f.valid]
-    return Codebooks(fc=learn_codebook([f.fc for f in use], params.fc), hog=learn_codebook([f.hog for f in use], params.hog))
+    return Codebooks(fc=learn_codebook([f.fc for f in use], params.fc), hog=learn_codebook([f.hog for f in use], params.hog),
+                     pattern=fingerprint(pattern) if pattern is not None else "")
 
 
 @task(version=1)
-def pose_descriptor(features: FrameFeatures, codebooks: Codebooks, params: DescriptorParams) -> np.ndarray:
-    """x = [H_FC, H_HOG, bbox] (N + M + 4,) float32; all zeros for an invalid frame."""
+def pose_descriptor(features: FrameFeatures, codebooks: Codebooks, params: DescriptorParams,
+                    pattern: Pattern | None = None) -> np.ndarray:
+    """x = [H_FC, H_HOG, bbox] (N + M + 4,) float32; all zeros for an invalid frame. Given the
+    suit's `pattern`, codebooks learned on another pattern are refused (same sizes, but every
+    code would sit elsewhere on the body)."""
     N, M = len(codebooks.fc), len(codebooks.hog)
+    if pattern is not None and codebooks.pattern and fingerprint(pattern) != codebooks.pattern:
+        raise InputError(f"the codebooks were learned on marker pattern {codebooks.pattern}, this sequence's suit has pattern "
+                         f"{fingerprint(pattern)}: train on a sequence filmed in this suit")
     if features.fc.shape[1] != codebooks.fc.shape[1]:
         raise InputError(f"the frame's Feature Context has {features.fc.shape[1]} bins, the codebook {codebooks.fc.shape[1]} "
                          "(a model trained on another pattern or descriptor layout)")
