@@ -298,8 +298,8 @@ def test_models_from_another_layout_are_refused_by_name():
 
 
 def test_codebooks_of_another_pattern_are_refused_naming_both():
-    from tasks.markers.descriptors import Codebooks, DescriptorParams
-    from tasks.markers.pattern import PatternParams, fingerprint, generate_pattern
+    from tasks.markers.descriptors import Codebooks, DescriptorParams, fingerprint
+    from tasks.markers.pattern import PatternParams, generate_pattern
     from tasks.markers.pose import FrameFeatures, pose_descriptor
 
     a, b = generate_pattern(PatternParams(seed=0)), generate_pattern(PatternParams(seed=1))

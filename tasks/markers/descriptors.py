@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -28,6 +29,9 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.markers.detect import Markers, silhouette_box
+
+if TYPE_CHECKING:
+    from tasks.markers.pattern import Pattern
 
 
 class FeatureContextParams(TaskParams):
@@ -152,6 +156,14 @@ def hog_cells(frame: np.ndarray, mask: np.ndarray, params: HogParams) -> np.ndar
     hist = hist.reshape(G * G, B)
     n = np.linalg.norm(hist, axis=1, keepdims=True)
     return np.divide(hist, n, out=np.zeros_like(hist), where=n > 0).astype(np.float32)
+
+
+def fingerprint(pattern: Pattern) -> str:
+    """A short stable id of a pattern's layout (12 hex digits of the SHA-1 of its grid)."""
+    import hashlib
+
+    g = np.ascontiguousarray(pattern.grid, dtype=np.int8)
+    return hashlib.sha1(f"{g.shape}:{pattern.classes}:".encode() + g.tobytes()).hexdigest()[:12]
 
 
 @dataclass(frozen=True)

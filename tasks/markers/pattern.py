@@ -92,14 +92,6 @@ class Pattern:
     restarts: int
 
 
-def fingerprint(pattern: Pattern) -> str:
-    """A short stable id of a pattern's layout (12 hex digits of the SHA-1 of its grid)."""
-    import hashlib
-
-    g = np.ascontiguousarray(pattern.grid, dtype=np.int8)
-    return hashlib.sha1(f"{g.shape}:{pattern.classes}:".encode() + g.tobytes()).hexdigest()[:12]
-
-
 def _readings(rows: int, cols: int, maps: list[tuple[tuple[int, int], ...]]) -> list[tuple[int, int, int, np.ndarray]]:
     """(cell p as flat index, transform index, completing cell, flat indices of its 9 cells)
     for every reading that lies inside the grid."""

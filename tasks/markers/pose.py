@@ -29,6 +29,7 @@ from tasks.markers.descriptors import (
     CodebookParams,
     Codebooks,
     DescriptorParams,
+    fingerprint,
     FeatureContextParams,
     hog_cells,
     learn_codebook,
@@ -36,7 +37,7 @@ from tasks.markers.descriptors import (
     vote,
 )
 from tasks.markers.detect import Markers
-from tasks.markers.pattern import Pattern, fingerprint
+from tasks.markers.pattern import Pattern
 from tasks.markers.rvm import RvmModel, RvmParams, predict, train_rvm
 from tasks.synth.frame import BodyFrame
 
