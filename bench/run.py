@@ -209,6 +209,40 @@ def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, floa
     return out
 
 
+def bench_markers_training(name: str, store_root: Path | None) -> dict[str, float]:
+    """Training the marker regressors on a whole training sequence, its frames already
+    rendered: the graph cut of every frame, detection, features, codebooks, descriptors and
+    the RVMs for every S and the baseline, on 2 local workers (started before the clock):
+    markers.<name>_train_s. Every segment and markers node cached in `store_root` is dropped
+    first, so all of them are computed; without `store_root` the frames are rendered first in
+    a temporary store (markers_train: ~45 min on 2 cores, not counted)."""
+    from flows import sequences
+    from flows.pipeline import augment
+    from flows.status import plan
+
+    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
+    key = name.replace("-", "_")
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(store_root or Path(tmp) / "store")
+        store.check_writable()
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="processes", workers=2) as r:
+            augment(seq, store, r, out_dir=None, stage="synth")
+        print(f"  {name} frames ready: {time.perf_counter() - t0:.1f} s", flush=True)
+        _, statuses = plan(seq, store, "markers")
+        dropped = [st for st in statuses if st.stage in ("segment", "markers") and st.state == "cached"]
+        for st in dropped:
+            store.forget(st.key)
+        with Runner(store, scheduler="processes", workers=2) as r:
+            r.executor()
+            t0 = time.perf_counter()
+            ctx, _ = augment(seq, store, r, out_dir=None, stage="markers")
+            wall = time.perf_counter() - t0
+        fresh = sum(1 for n in ctx.graph.nodes.values() if n.stage in ("segment", "markers") and n.id in set(ctx.result.ran))
+    print(f"  {name} training: {wall:.1f} s ({fresh} nodes computed)", flush=True)
+    return {f"markers.{key}_train_s": round(wall, 1), f"markers.{key}_train_nodes": fresh}
+
+
 def bench_markers() -> dict[str, float]:
     """The per-frame marker pipeline once trained, on one core (OpenCV one thread), on a
     640x360 marker-suit frame: graph cut as markers_test configures it (static camera: no
@@ -314,11 +348,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
-                         "sequence), markers (the per-frame marker pipeline)")
+                         "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train)")
     ap.add_argument("--store", type=Path, default=None,
-                    help="store for the whole-sequence segment bench (kept; default: a temporary one, rendering first)")
+                    help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
+                         "reused; default: a temporary one, rendering first)")
     a = ap.parse_args()
     only = set(a.only.split(","))
     frames, overhead_frames = (30, 4) if a.quick else (300, 40)
@@ -334,6 +369,8 @@ def main() -> None:
         results.update(bench_segment_sequence("yoga-small" if a.quick else "yoga", a.store))
     if "markers" in only:
         results.update(bench_markers())
+    if "markers_train" in only:
+        results.update(bench_markers_training("markers_train-small" if a.quick else "markers_train", a.store))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
