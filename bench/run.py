@@ -247,7 +247,7 @@ def bench_markers() -> dict[str, float]:
     """The per-frame marker pipeline once trained, on one core (OpenCV one thread), on a
     640x360 marker-suit frame: graph cut as markers_test configures it (static camera: no
     flow; the cut at half resolution), detection, Feature
-    Context + HOG, descriptor, RVM prediction with 512 relevance vectors:
+    Context + HOG, descriptor, RVM prediction with 1500 relevance vectors:
     markers.fps_640x360 (and the parts in ms)."""
     import cv2
 
@@ -281,9 +281,10 @@ def bench_markers() -> dict[str, float]:
     pri = learn_priors([a.rgb], [a.mask], PriorParams(scale=seg.scale), [b.rgb] if seg.camera == "moving" else None)
     rng = np.random.default_rng(0)
     cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32) / 90, hog=rng.random((100, 36)).astype(np.float32) / 6)
-    model = RvmModel(basis=rng.random((512, 304)).astype(np.float32) / 50, weights=rng.normal(size=(513, V)).astype(np.float32),
-                     width=0.2, y_mean=np.zeros(V, np.float32), y_scale=np.ones(V, np.float32), alpha=np.ones(513, np.float32),
-                     beta=1.0, candidates=512, iterations=1)
+    R = 1500  # the largest basis (every candidate kept: the slowest prediction)
+    model = RvmModel(basis=rng.random((R, 304)).astype(np.float32) / 50, weights=rng.normal(size=(R + 1, V)).astype(np.float32),
+                     width=0.2, y_mean=np.zeros(V, np.float32), y_scale=np.ones(V, np.float32), alpha=np.ones(R + 1, np.float32),
+                     beta=1.0, candidates=R, iterations=1)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     parts: dict[str, list[float]] = {k: [] for k in ("segment", "detect", "features", "descriptor", "regress")}
