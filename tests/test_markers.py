@@ -322,3 +322,22 @@ def test_frames_without_markers_are_flagged_and_interpolated():
     p = predict_poses(model, xs, PredictParams(smooth_frames=0))
     assert p.valid.tolist() == [True, False, True]
     assert np.allclose(p.y[1], (p.y[0] + p.y[2]) / 2)  # no silent zero pose: filled from its neighbours
+
+
+def test_limb_difference_interval_separates_a_real_gain_from_noise():
+    from flows.stages.markers import limb_difference_interval
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.markers.pose import LIMBS
+
+    rng = np.random.default_rng(0)
+    n, J = 300, len(MAJOR_JOINTS)
+    base = 5 + rng.normal(0, 1, (n, J))
+    mk = base + rng.normal(0, 1, (n, J))  # no difference on average
+    k = MAJOR_JOINTS.index(LIMBS[0])
+    mk[:, k] -= 2.0  # a clear gain on the first limb
+    lo, hi = limb_difference_interval(mk, base, block=25)
+    assert lo.shape == hi.shape == (len(LIMBS),) and (lo <= hi).all()
+    assert -2.5 < lo[0] and hi[0] < -1.5
+    assert ((lo[1:] < 0) & (hi[1:] > 0)).mean() >= 0.7  # mostly undecided where nothing differs
+    again = limb_difference_interval(mk, base, block=25)
+    assert np.array_equal(again[0], lo)  # seeded

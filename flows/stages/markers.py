@@ -155,8 +155,23 @@ def _errors(ctx: Context) -> dict[str, Any] | None:
         for s, ref in by_s.items():
             p: Prediction = ctx.read(ref, Prediction)
             err = joint_errors_deg(p.y, truth)  # (n, J)
-            res[(kind, s)] = {"per_joint": err.mean(axis=0), "valid": p.valid}
+            res[(kind, s)] = {"per_joint": err.mean(axis=0), "per_frame": err, "valid": p.valid}
     return res
+
+
+def limb_difference_interval(markers: np.ndarray, baseline: np.ndarray, block: int, draws: int = 2000,
+                             seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95 % bootstrap interval (lo, hi), each (len(LIMBS),) degrees, of the mean per-limb error
+    difference markers - baseline, from per-frame errors (n, J), resampling blocks of `block`
+    consecutive frames (seeded: the same numbers every run)."""
+    k = [MAJOR_JOINTS.index(j) for j in LIMBS]
+    diff = (markers - baseline)[:, k]
+    starts = np.arange(0, len(diff), block)
+    sums = np.stack([diff[a : a + block].sum(axis=0) for a in starts])
+    sizes = np.array([len(diff[a : a + block]) for a in starts], float)
+    pick = np.random.default_rng(seed).integers(0, len(starts), (draws, len(starts)))
+    means = sums[pick].sum(axis=1) / sizes[pick].sum(axis=1)[:, None]
+    return np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
 
 
 def metrics(ctx: Context) -> dict[str, float] | None:
@@ -177,6 +192,14 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         out[f"limb_{j}_deg"] = round(float(errs[("markers", best)]["per_joint"][k]), 3)
         out[f"limb_{j}_baseline_deg"] = round(float(errs[("baseline", best)]["per_joint"][k]), 3)
     out["limbs_better_than_baseline"] = int(sum(out[f"limb_{j}_deg"] < out[f"limb_{j}_baseline_deg"] for j in LIMBS))
+    # how sure is each limb's verdict: a 95 % interval of (markers - baseline) from a bootstrap
+    # over 1 s blocks of frames (neighbouring frames of a video are not independent samples)
+    lo, hi = limb_difference_interval(errs[("markers", best)]["per_frame"], errs[("baseline", best)]["per_frame"],
+                                      block=max(1, round(ctx.outputs["ingest"].get("fps") or 25)))
+    for j, a, b in zip(LIMBS, lo, hi):
+        out[f"limb_{j}_diff_ci95_lo"], out[f"limb_{j}_diff_ci95_hi"] = round(float(a), 3), round(float(b), 3)
+    out["limbs_significantly_better"] = int((hi < 0).sum())
+    out["limbs_significantly_worse"] = int((lo > 0).sum())
     out["no_pose_frames"] = int((~errs[("markers", best)]["valid"]).sum())
     out["frames"] = len(o["frames"])
     return out
