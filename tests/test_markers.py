@@ -341,3 +341,21 @@ def test_limb_difference_interval_separates_a_real_gain_from_noise():
     assert ((lo[1:] < 0) & (hi[1:] > 0)).mean() >= 0.7  # mostly undecided where nothing differs
     again = limb_difference_interval(mk, base, block=25)
     assert np.array_equal(again[0], lo)  # seeded
+
+
+def test_rvm_rank_one_updates_match_a_fresh_posterior():
+    from tasks.markers.rvm import _Model
+
+    rng = np.random.default_rng(0)
+    n, B, V = 200, 30, 3
+    phi = np.concatenate([rng.normal(size=(n, B - 1)), np.ones((n, 1))], axis=1)
+    G, pty = phi.T @ phi, phi.T @ rng.normal(size=(n, V))
+    alpha = np.full(B, np.inf)
+    alpha[[3, 7, B - 1]] = [2.0, 0.5, 1.0]
+    st = _Model(G, pty, alpha, 2.0)
+    for op, i, a in (("add", 5, 0.7), ("re", 3, 4.0), ("del", 7, None), ("add", 0, 0.3), ("re", 0, 0.05)):
+        {"add": lambda: st.add(i, a), "re": lambda: st.reestimate(i, a), "del": lambda: st.delete(i)}[op]()
+        ref = _Model(G, pty, st.alpha.copy(), st.beta)
+        assert list(st.k) == list(ref.k), op
+        for got, want in ((st.sigma, ref.sigma), (st.mu, ref.mu), (st.S, ref.S), (st.Q, ref.Q)):
+            assert np.allclose(got, want, rtol=1e-9, atol=1e-9), op

@@ -8,9 +8,10 @@ exp(-||x - xb||^2 / (2 w^2)) with w the median distance between basis descriptor
 alpha_s per basis function *shared by all V outputs*, and the noise one precision beta,
 maximising the marginal likelihood with Tipping & Faul's (2003) sequential algorithm
 (`fit_weights`: one basis in, out or re-estimated per step, by rank-one updates); a basis
-whose alpha goes to infinity leaves the model (its weights are zero), what stays are the relevance vectors. With Sigma = (beta Phi^T Phi + diag(alpha))^-1
-the weights are Mu = beta Sigma Phi^T Y, and beta = V (n - sum gamma) / ||Y - Phi Mu||^2
-with gamma_s = 1 - alpha_s Sigma_ss. Targets are centred and scaled per output first.
+whose alpha goes to infinity leaves the model (its weights are zero), what stays are the
+relevance vectors. With Sigma = (beta Phi^T Phi + diag(alpha))^-1 the weights are
+Mu = beta Sigma Phi^T Y, and beta = V (n - sum gamma) / ||Y - Phi Mu||^2 with
+gamma_s = 1 - alpha_s Sigma_ss. Targets are centred and scaled per output first.
 """
 
 from __future__ import annotations
@@ -182,8 +183,8 @@ def fit_weights(phi: np.ndarray, y: np.ndarray, params: RvmParams) -> tuple[np.n
     take the next `adds_per_step - 1` best additions with it, each re-checked against the
     model the ones before it made) and applies it as a rank-one update (`_Model`). Beta is
     re-estimated every `beta_every` steps, and always before stopping: it stops when no step
-    gains more than `tol` per training example and no deletion gains at all. The last column of `phi` (the bias) starts
-    in the model and stays."""
+    gains more than `tol` per training example and no deletion gains at all. The last
+    column of `phi` (the bias) starts in the model and stays."""
     n, B = phi.shape
     V = y.shape[1]
     G, pty, yy = phi.T @ phi, phi.T @ y, float((y**2).sum())
