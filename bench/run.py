@@ -247,7 +247,8 @@ def bench_markers() -> dict[str, float]:
     """The per-frame marker pipeline once trained, on one core (OpenCV one thread), on a
     640x360 marker-suit frame: graph cut as markers_test configures it (static camera: no
     flow; the cut at half resolution), detection, Feature
-    Context + HOG, descriptor, RVM prediction with 1500 relevance vectors:
+    Context + HOG, the silhouette's Shape Context, descriptor (the default layout, U = 704), RVM
+    prediction with 1500 relevance vectors:
     markers.fps_640x360 (and the parts in ms)."""
     import cv2
 
@@ -255,7 +256,8 @@ def bench_markers() -> dict[str, float]:
     from tasks.markers.descriptors import Codebooks, DescriptorParams
     from tasks.markers.detect import DetectParams, LearnColourParams, detect_markers, learn_colours
     from tasks.markers.pattern import PatternParams, generate_pattern
-    from tasks.markers.pose import PredictParams, frame_features, pose_descriptor, predict_poses, V
+    from tasks.markers.pose import (PredictParams, ShapeContextParams, VoteParams, V, frame_features, pose_descriptor,
+                                    predict_poses, shape_context, shape_descriptor)
     from tasks.markers.rvm import RvmModel
     from tasks.markers.suit import SuitParams, make_suit, render_suit_frame
     from tasks.segment.graphcut import GraphCutParams, segment_frame
@@ -282,12 +284,14 @@ def bench_markers() -> dict[str, float]:
     rng = np.random.default_rng(0)
     cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32) / 90, hog=rng.random((100, 36)).astype(np.float32) / 6)
     R = 1500  # the largest basis (every candidate kept: the slowest prediction)
-    model = RvmModel(basis=rng.random((R, 304)).astype(np.float32) / 50, weights=rng.normal(size=(R + 1, V)).astype(np.float32),
+    shape_cb = rng.random((100, 60)).astype(np.float32) / 30
+    U = 200 + DescriptorParams().hog_bands * 100 + 4 + (100 if DescriptorParams().silhouette else 0)
+    model = RvmModel(basis=rng.random((R, U)).astype(np.float32) / 50, weights=rng.normal(size=(R + 1, V)).astype(np.float32),
                      width=0.2, y_mean=np.zeros(V, np.float32), y_scale=np.ones(V, np.float32), alpha=np.ones(R + 1, np.float32),
                      beta=1.0, candidates=R, iterations=1)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    parts: dict[str, list[float]] = {k: [] for k in ("segment", "detect", "features", "descriptor", "regress")}
+    parts: dict[str, list[float]] = {k: [] for k in ("segment", "detect", "features", "silhouette", "descriptor", "regress")}
     try:
         for _ in range(5):
             t0 = time.perf_counter()
@@ -298,11 +302,13 @@ def bench_markers() -> dict[str, float]:
             t2 = time.perf_counter()
             ft = frame_features(b.rgb, mask, mk, DescriptorParams())
             t3 = time.perf_counter()
-            x = pose_descriptor(ft, cbs, DescriptorParams())
+            xs = shape_descriptor(shape_context(mask, ShapeContextParams()), shape_cb, VoteParams())
             t4 = time.perf_counter()
-            predict_poses(model, [x], PredictParams(smooth_frames=0))
+            x = pose_descriptor(ft, cbs, DescriptorParams(), silhouette=xs)
             t5 = time.perf_counter()
-            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            predict_poses(model, [x], PredictParams(smooth_frames=0))
+            t6 = time.perf_counter()
+            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
                 parts[k].append(v)
     finally:
         cv2.setNumThreads(threads)

@@ -222,19 +222,31 @@ def test_hog_sees_the_silhouette_edges_by_orientation():
     assert hog_cells(frame, np.zeros_like(mask), HogParams()).shape == (0, 36)
 
 
-def test_pose_descriptor_is_u_304_and_zero_without_markers(pattern):
-    from tasks.markers.descriptors import Codebooks, DescriptorParams, pose_descriptor
+def test_pose_descriptor_layouts_thesis_u_304_and_default_u_704(pattern):
+    from tasks.markers.descriptors import Codebooks, DescriptorParams
+    from tasks.markers.pose import frame_features, pose_descriptor
 
     rng = np.random.default_rng(0)
     cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32), hog=rng.random((100, 36)).astype(np.float32))
     img, mask, lab, centres, cls = suit_image(pattern)
     mk = markers_of(centres, cls, 200)
     mk = type(mk)(mk.xy, mk.cls, mk.score, 200.0, np.array([30, 30, 200, 200], np.float32))
-    x = pose_descriptor(img, mask, mk, cbs, DescriptorParams())
+    ft = frame_features(img, mask, mk, DescriptorParams())
+    thesis = DescriptorParams(hog_bands=1, silhouette=False)
+    x = pose_descriptor(ft, cbs, thesis)
+    H, W = mask.shape
     assert x.shape == (304,) and x[:200].sum() == pytest.approx(1) and x[200:300].sum() == pytest.approx(1)
-    assert np.allclose(x[300:], np.array([30, 30, 200, 200]) / 260)
-    empty = markers_of(np.zeros((0, 2)), [], 200)
-    assert not pose_descriptor(img, mask, empty, cbs, DescriptorParams()).any()
+    assert np.allclose(x[300:], np.array([30, 30, 200, 200]) / np.array([W, H, W, H]))
+    sc = np.full(100, 0.01, np.float32)
+    y = pose_descriptor(ft, cbs, DescriptorParams(), silhouette=sc)
+    assert y.shape == (704,) and y[:200].sum() == pytest.approx(1)
+    bands = y[200:600].reshape(4, 100)
+    assert bands.sum() == pytest.approx(1, abs=1e-5) and (bands.sum(axis=1) > 0).sum() >= 2  # HOG split by grid rows
+    assert np.array_equal(y[600:604], x[300:]) and np.array_equal(y[604:], sc)
+    with pytest.raises(InputError, match="Shape Context"):
+        pose_descriptor(ft, cbs, DescriptorParams())
+    empty = frame_features(img, mask, markers_of(np.zeros((0, 2)), [], 200), DescriptorParams())
+    assert not pose_descriptor(empty, cbs, thesis).any() and not pose_descriptor(empty, cbs, DescriptorParams(), silhouette=sc).any()
 
 
 # -- the markers stage, end to end on tiny marker-suit sequences ------------------------
@@ -268,7 +280,7 @@ def test_markers_stage_trains_then_regresses_a_test_sequence_reusing_the_trainin
     labels = ctx.read(ctx.outputs["synth"]["labels"][0], np.ndarray)
     assert set(np.unique(labels)) >= {-2, -1, 0, 1, 2}  # the suit is on, with all three marker classes
     x = ctx.read(o["per_frame"]["x"][3], np.ndarray)
-    assert x.shape == (304,) and x[:200].sum() == pytest.approx(1, abs=1e-4)
+    assert x.shape == (704,) and x[:200].sum() == pytest.approx(1, abs=1e-4)
     with Runner(store, scheduler="sync") as r:
         ctx2, _ = augment(test, store, r, out_dir=tmp_path / "out" / "mtest")
         metrics = evaluate(test, store, r, stage="markers")
@@ -306,7 +318,7 @@ def test_codebooks_of_another_pattern_are_refused_naming_both():
     assert fingerprint(a) == fingerprint(generate_pattern(PatternParams(seed=0))) != fingerprint(b)
     cbs = Codebooks(fc=np.ones((200, 180), np.float32), hog=np.ones((100, 36), np.float32), pattern=fingerprint(a))
     ft = FrameFeatures(fc=np.ones((5, 180), np.float32), hog=np.ones((64, 36), np.float32), bbox=np.zeros(4, np.float32), valid=True)
-    assert pose_descriptor(ft, cbs, DescriptorParams(), a).shape == (304,)
+    assert pose_descriptor(ft, cbs, DescriptorParams(), a, silhouette=np.zeros(100, np.float32)).shape == (704,)
     with pytest.raises(InputError, match=f"pattern {fingerprint(a)}.*pattern {fingerprint(b)}"):
         pose_descriptor(ft, cbs, DescriptorParams(), b)
 

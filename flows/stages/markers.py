@@ -72,12 +72,14 @@ def _per_frame(ctx: Context, colours: Out) -> dict[str, dict[int, Out]]:
 
 def _descriptors(ctx: Context, per: dict[str, dict[int, Out]], codebooks: Out, shape_cb: Out) -> None:
     pattern = (ctx.outputs.get("synth") or {}).get("pattern")
+    params = DescriptorParams()
     for i, f in per["features"].items():
-        inputs = {"features": f, "codebooks": codebooks} | ({"pattern": pattern} if pattern is not None else {})
-        x = ctx.add(Node(f"markers/descriptor/{i:06d}", pose_descriptor, STAGE, inputs=inputs,
-                         params=DescriptorParams(), frame=i))
         xs = ctx.add(Node(f"markers/shape_descriptor/{i:06d}", shape_descriptor, STAGE,
                           inputs={"histograms": per["sc"][i], "codebook": shape_cb}, params=VoteParams(), frame=i))
+        inputs = {"features": f, "codebooks": codebooks} | ({"pattern": pattern} if pattern is not None else {})
+        if params.silhouette:
+            inputs["silhouette"] = Out(xs.id)
+        x = ctx.add(Node(f"markers/descriptor/{i:06d}", pose_descriptor, STAGE, inputs=inputs, params=params, frame=i))
         per["x"][i], per["xs"][i] = Out(x.id), Out(xs.id)
 
 

@@ -49,14 +49,14 @@ def marker_histograms(markers: Markers, params: FeatureContextParams) -> np.ndar
     A, Rb, C = params.angular_bins, params.radial_bins, params.classes
     out = np.zeros((n, C, Rb, A), np.float32)
     if n < 2 or markers.height <= 0:
-        return out.reshape(n, -1)
+        return out.reshape(n, C * Rb * A)
     if markers.cls.size and int(markers.cls.max()) >= C:
         raise InputError(f"markers have class {int(markers.cls.max())}, the descriptor was set up for {C} classes")
     R = params.radius_frac * markers.height
     tree = cKDTree(markers.xy)
     pairs = tree.query_pairs(R, output_type="ndarray")
     if len(pairs) == 0:
-        return out.reshape(n, -1)
+        return out.reshape(n, C * Rb * A)
     i = np.concatenate([pairs[:, 0], pairs[:, 1]])
     j = np.concatenate([pairs[:, 1], pairs[:, 0]])
     d = markers.xy[j] - markers.xy[i]
@@ -177,25 +177,18 @@ class Codebooks:
 
 
 class DescriptorParams(TaskParams):
+    """The pose descriptor's layout. The thesis' x = [H_FC, H_HOG, bbox] (U = 304) is
+    `hog_bands=1, silhouette=False`. The default goes beyond it, chosen by cross-validation
+    on markers_train: the HOG cells vote in 4 bands of grid rows (where on the body a
+    gradient was seen, which one global histogram loses) and the silhouette's Shape Context
+    histogram is appended, U = 200 + 4 * 100 + 4 + 100 = 704 (markers_test, 900 frames, no
+    filter: 4.88° -> 4.82°, limbs better than the silhouette baseline 7 -> 8 of 8)."""
+
     fc: FeatureContextParams = FeatureContextParams()
     hog: HogParams = HogParams()
     votes: int = Field(default=5, ge=1)
-
-
-@task(version=1, libraries=("opencv-python-headless",))
-def pose_descriptor(frame: np.ndarray, mask: np.ndarray, markers: Markers, codebooks: Codebooks,
-                    params: DescriptorParams) -> np.ndarray:
-    """x (N + M + 4,) float32 for one frame; all zeros when the silhouette is empty or no
-    marker was found (the caller flags such a frame as "no pose")."""
-    N, M = len(codebooks.fc), len(codebooks.hog)
-    x = np.zeros(N + M + 4, np.float32)
-    if not mask.any() or len(markers.xy) == 0:
-        return x
-    x[:N] = vote(marker_histograms(markers, params.fc), codebooks.fc, params.votes)
-    x[N : N + M] = vote(hog_cells(frame, mask, params.hog), codebooks.hog, params.votes)
-    H, W = mask.shape
-    x[N + M :] = markers.bbox / np.array([W, H, W, H], np.float32)
-    return x
+    hog_bands: int = Field(default=4, ge=1, description="HOG votes pooled separately over this many bands of cell rows (thesis: 1)")
+    silhouette: bool = Field(default=True, description="append the silhouette's Shape Context vote histogram (thesis: no)")
 
 
 def kmeans(x: np.ndarray, k: int, seed: int, iters: int = 20) -> tuple[np.ndarray, np.ndarray]:

@@ -118,10 +118,12 @@ def learn_codebooks(features: list[FrameFeatures], params: CodebooksParams, patt
 
 @task(version=1)
 def pose_descriptor(features: FrameFeatures, codebooks: Codebooks, params: DescriptorParams,
-                    pattern: Pattern | None = None) -> np.ndarray:
-    """x = [H_FC, H_HOG, bbox] (N + M + 4,) float32; all zeros for an invalid frame. Given the
-    suit's `pattern`, codebooks learned on another pattern are refused (same sizes, but every
-    code would sit elsewhere on the body)."""
+                    pattern: Pattern | None = None, silhouette: np.ndarray | None = None) -> np.ndarray:
+    """x = [H_FC (N), H_HOG (hog_bands * M), bbox (4), H_SC (len(silhouette)) if
+    params.silhouette] float32 (thesis layout: U = N + M + 4 = 304); all zeros for an invalid
+    frame. `silhouette`: the frame's `shape_descriptor`. Given the suit's `pattern`, codebooks
+    learned on another pattern are refused (same sizes, but every code would sit elsewhere on
+    the body)."""
     N, M = len(codebooks.fc), len(codebooks.hog)
     if pattern is not None and codebooks.pattern and fingerprint(pattern) != codebooks.pattern:
         raise InputError(f"the codebooks were learned on marker pattern {codebooks.pattern}, this sequence's suit has pattern "
@@ -129,12 +131,23 @@ def pose_descriptor(features: FrameFeatures, codebooks: Codebooks, params: Descr
     if features.fc.shape[1] != codebooks.fc.shape[1]:
         raise InputError(f"the frame's Feature Context has {features.fc.shape[1]} bins, the codebook {codebooks.fc.shape[1]} "
                          "(a model trained on another pattern or descriptor layout)")
-    x = np.zeros(N + M + 4, np.float32)
+    if params.silhouette and silhouette is None:
+        raise InputError("params.silhouette asks for the frame's Shape Context histogram; none was given")
+    B = params.hog_bands
+    sc = np.asarray(silhouette, np.float32) if params.silhouette else np.zeros(0, np.float32)
+    x = np.zeros(N + B * M + 4 + len(sc), np.float32)
     if not features.valid:
         return x
     x[:N] = vote(features.fc, codebooks.fc, params.votes)
-    x[N : N + M] = vote(features.hog, codebooks.hog, params.votes)
-    x[N + M :] = features.bbox
+    G = params.hog.grid
+    if len(features.hog) == G * G and B > 1:
+        band = np.arange(G * G) // G * B // G  # the band of each cell's grid row
+        for b in range(B):
+            x[N + b * M : N + (b + 1) * M] = vote(features.hog[band == b], codebooks.hog, params.votes) / B
+    else:
+        x[N : N + M] = vote(features.hog, codebooks.hog, params.votes)
+    x[N + B * M : N + B * M + 4] = features.bbox
+    x[N + B * M + 4 :] = sc
     return x
 
 
