@@ -285,7 +285,9 @@ def bench_markers() -> dict[str, float]:
     cbs = Codebooks(fc=rng.random((200, 180)).astype(np.float32) / 90, hog=rng.random((100, 36)).astype(np.float32) / 6)
     R = 1500  # the largest basis (every candidate kept: the slowest prediction)
     shape_cb = rng.random((100, 60)).astype(np.float32) / 30
-    U = 200 + DescriptorParams().hog_bands * 100 + 4 + (100 if DescriptorParams().silhouette else 0)
+    xs_a = shape_descriptor(shape_context(a.mask, ShapeContextParams()), shape_cb, VoteParams())
+    U = len(pose_descriptor(frame_features(a.rgb, a.mask, detect_markers(a.rgb, a.mask, colours, DetectParams()), DescriptorParams()),
+                            cbs, DescriptorParams(), silhouette=xs_a))  # the default layout's size
     model = RvmModel(basis=rng.random((R, U)).astype(np.float32) / 50, weights=rng.normal(size=(R + 1, V)).astype(np.float32),
                      width=0.2, y_mean=np.zeros(V, np.float32), y_scale=np.ones(V, np.float32), alpha=np.ones(R + 1, np.float32),
                      beta=1.0, candidates=R, iterations=1)

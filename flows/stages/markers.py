@@ -259,7 +259,7 @@ def _plots(errs: dict[Any, Any], sizes: list[int], d: Path) -> list[Path]:
     plt.close(fig)
     best = min(sizes, key=lambda s: float(errs[("markers", s)]["per_joint"][1:].mean()))
     fig, ax = plt.subplots(figsize=(12, 4))
-    ax.bar(x - 0.2, errs[("markers", best)]["per_joint"], 0.4, label="markers: Feature Context + HOG (+ silhouette, U = 704)" if DescriptorParams().silhouette else "markers: Feature Context + HOG")
+    ax.bar(x - 0.2, errs[("markers", best)]["per_joint"], 0.4, label="markers: Feature Context + HOG" + (" + silhouette" if DescriptorParams().silhouette else ""))
     ax.bar(x + 0.2, errs[("baseline", best)]["per_joint"], 0.4, label="baseline: silhouette Shape Context")
     ax.set_xticks(x, names, rotation=60, ha="right", fontsize=8)
     ax.set_ylabel("mean angular error [°]")

@@ -140,12 +140,11 @@ def pose_descriptor(features: FrameFeatures, codebooks: Codebooks, params: Descr
         return x
     x[:N] = vote(features.fc, codebooks.fc, params.votes)
     G = params.hog.grid
-    if len(features.hog) == G * G and B > 1:
-        band = np.arange(G * G) // G * B // G  # the band of each cell's grid row
-        for b in range(B):
-            x[N + b * M : N + (b + 1) * M] = vote(features.hog[band == b], codebooks.hog, params.votes) / B
-    else:
-        x[N : N + M] = vote(features.hog, codebooks.hog, params.votes)
+    if len(features.hog) != G * G:
+        raise InputError(f"the frame has {len(features.hog)} HOG cells, params.hog.grid = {G} asks for {G * G}")
+    band = np.arange(G * G) // G * B // G  # the band of each cell's grid row
+    for b in range(B):
+        x[N + b * M : N + (b + 1) * M] = vote(features.hog[band == b], codebooks.hog, params.votes) / B
     x[N + B * M : N + B * M + 4] = features.bbox
     x[N + B * M + 4 :] = sc
     return x
