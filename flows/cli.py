@@ -257,6 +257,59 @@ def edit_mask(
     _guard(go)
 
 
+def _parse_vec(text: str, what: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        _fail(f"{what} must be x,y,z (a rotation vector in radians), got {text!r}", 2)
+    return x, y, z
+
+
+@edit_app.command("pose")
+def edit_pose(
+    seq: Annotated[str, typer.Argument(help="sequence name")],
+    frame: Annotated[int, typer.Option("--frame", min=0, help="source frame number")],
+    preset: Annotated[str | None, typer.Option("--preset", help="a pose of the library: an initial pose (the body is aligned to the silhouette there)")] = None,
+    joint: Annotated[list[str] | None, typer.Option("--joint", help="a joint to pin at this frame (repeat with --rot for several)")] = None,
+    rot: Annotated[list[str] | None, typer.Option("--rot", help="x,y,z rotation vector [rad] of the --joint before it (anny local-ref axes)")] = None,
+    root_rotation: Annotated[str | None, typer.Option("--root-rotation", help="x,y,z: the body's global orientation, skipping the automatic turn search")] = None,
+    sequences: SeqDirOpt = None,
+) -> None:
+    """Set a pose keyframe: an initial pose (--preset) or per-joint corrections (--joint/--rot)
+    that pin those joints at this frame and steer the frames leading to it.
+
+    Example: [bold]reclothe edit pose yoga --frame 0 --preset mountain[/]  ·  [bold]reclothe edit pose taiji --frame 80 --joint lowerarm01.L --rot 0,0,1.2[/]
+    """
+
+    def go() -> None:
+        from schemas.edits import PoseKeyframe
+        from schemas.yamlio import dump_yaml
+        from tasks.body.fit import keyframe_rotvecs
+
+        joints, rots = joint or [], rot or []
+        if len(joints) != len(rots):
+            _fail(f"give one --rot per --joint: got {len(joints)} joints and {len(rots)} rotations", 2)
+        sequence = seqs.load(seq, sequences)
+        old = next((k for k in sequence.edits.pose_keyframes if k.frame == frame), None)
+        merged = dict(old.joints) if old else {}
+        merged.update({j: _parse_vec(r, f"--rot for {j}") for j, r in zip(joints, rots)})
+        try:
+            edit = PoseKeyframe(frame=frame, preset=preset or (old.preset if old else None), joints=merged,
+                                root_rotation=_parse_vec(root_rotation, "--root-rotation") if root_rotation else (old.root_rotation if old else None))
+            keyframe_rotvecs(edit)
+        except ValueError as exc:
+            _fail(str(exc), 2)
+        edits = sequence.edits.with_edit("pose_keyframes", edit)
+        path = sequence.edits_path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".yaml.part")
+        tmp.write_text(dump_yaml(edits))
+        tmp.replace(path)  # never a half-written edits file
+        out_console.print(f"pose keyframe at frame {frame} saved in {path}")
+
+    _guard(go)
+
+
 @app.command()
 def preview(
     seq: SeqArg = None,

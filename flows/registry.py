@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, ingest, markers, segment, synth
+from flows.stages import Context, body, ingest, markers, segment, synth
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,8 @@ STAGES: tuple[Stage, ...] = (
           segment.build, segment.export, segment.metrics),
     Stage("markers", "marker-suit sequences only: detection, Feature Context + HOG descriptors, RVM pose regression, silhouette baseline",
           markers.build, markers.export, markers.metrics),
+    Stage("body", "shape and pose from silhouettes: initial pose edit, Nelder-Mead shape (MACRO, MICRO), pose chains; BVH, glTF",
+          body.build, body.export, body.metrics),
 )
 
 

@@ -109,6 +109,14 @@ class SegmentSpec(_Model):
     scale: float = Field(default=1.0, gt=0, le=1)
 
 
+class BodySpec(_Model):
+    """How the body is fitted. `floor`: the actor stands on the world's z = 0 plane, which fixes
+    the root's height and, with a calibrated camera, the body's scale; None: yes for synthetic
+    sequences, no for footage (whose default camera defines no floor)."""
+
+    floor: bool | None = None
+
+
 class SequenceSpec(_Model):
     name: str = Field(pattern=NAME_PATTERN)
     description: str = ""
@@ -121,6 +129,7 @@ class SequenceSpec(_Model):
     )
     edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
     segment: SegmentSpec = SegmentSpec()
+    body: BodySpec = BodySpec()
     markers: MarkerSpec | None = Field(default=None, description="marker-suit pose estimation (`reclothe markers ...`)")
 
     @field_validator("edits")

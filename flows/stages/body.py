@@ -1,0 +1,209 @@
+"""Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
+chains from every initial pose, forward and backward, guided by per-joint keyframes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flows.graph import Node, Out, chain_order
+from flows.media import write_png
+from flows.stages import Context
+from flows.stages.synth import BODY
+from schemas.edits import PoseKeyframe
+from schemas.errors import InputError
+from tasks.body.fit import (
+    EnergyParams,
+    FittedBody,
+    InitialPoseParams,
+    PosedBodyParams,
+    PoseFit,
+    PoseFitParams,
+    ShapeFit,
+    ShapeFitParams,
+    SilhouetteParams,
+    body_silhouette,
+    estimate_shape,
+    fit_pose,
+    initial_pose,
+    keyframe_rotvecs,
+    make_rig,
+    posed_body,
+    ReferencePoseParams,
+    reference_pose,
+)
+from tasks.body.rig import Rig, RigParams
+from tasks.camera import Camera
+
+STAGE = "body"
+HOW = "give one with `reclothe edit pose SEQ --frame N --preset NAME` (presets: `reclothe edit pose --help`)"
+#: a frame whose fitted silhouette overlaps the actor's mask less than this is flagged
+DIVERGED_IOU = 0.8
+
+
+def floor_of(ctx: Context) -> bool:
+    spec = ctx.seq.spec.body
+    if spec.floor is not None:
+        return spec.floor
+    return ctx.outputs.get("synth") is not None  # a synthetic world has its floor at z = 0
+
+
+def build(ctx: Context) -> bool:
+    seg = ctx.outputs.get("segment")
+    if seg is None:
+        return False
+    masks: dict[int, Out] = seg["masks"]
+    ing = ctx.outputs["ingest"]
+    indices: list[int] = ing["indices"]
+    camera: Out = ing["camera"]
+    seq = ctx.seq
+    edits = list(seq.edits.pose_keyframes)
+    for e in edits:  # every edit is checked before anything runs
+        if e.frame not in masks:
+            raise InputError(f"pose keyframe at frame {e.frame}: not a frame of {seq.name!r} with a mask "
+                             f"(frames {indices[0]}..{indices[-1]})")
+        keyframe_rotvecs(e)
+    anchors = sorted((e for e in edits if e.preset is not None), key=lambda e: e.frame)
+    if not anchors:
+        ctx.blocked[STAGE] = f"sequence {seq.name!r} has no initial pose (a pose keyframe with a preset); {HOW}"
+        return False
+    guides = {e.frame: e for e in edits if e.preset is None}
+    energy = EnergyParams(floor=floor_of(ctx))
+    ref = anchors[0]
+    starts: dict[int, Out] = {}
+    inits: dict[int, Out] = {}
+    for a in anchors:
+        node = ctx.add(Node(f"body/initial/{a.frame:06d}", initial_pose, STAGE,
+                            inputs={"mask": masks[a.frame], "camera": camera}, edits={"edit": a},
+                            params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
+        inits[a.frame] = Out(node.id)
+    shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera},
+                         params=ShapeFitParams(frame=ref.frame, energy=energy), resources={"body": BODY}))
+    rig = ctx.add(Node("body/rig", make_rig, STAGE, inputs={"fit": Out(shape.id)}, params=RigParams(), resources={"body": BODY}))
+    ref_node = ctx.add(Node(f"body/pose/{ref.frame:06d}", reference_pose, STAGE, inputs={"fit": Out(shape.id)},
+                             params=ReferencePoseParams(frame=ref.frame), frame=ref.frame))
+    fits: dict[int, Out] = {ref.frame: Out(ref_node.id)}
+    for a in anchors[1:]:  # a later initial pose: its preset pinned, its root refined on the fitted body
+        node = ctx.add(Node(f"body/pose/{a.frame:06d}", fit_pose, STAGE,
+                            inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame]},
+                            edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, guide_frame=a.frame), frame=a.frame))
+        fits[a.frame] = Out(node.id)
+    for chain in chain_order(indices, [a.frame for a in anchors]):
+        forward = len(chain) < 2 or chain[1] > chain[0]
+        prev = fits[chain[0]]
+        for f in chain[1:]:
+            # the next per-joint keyframe along this chain (this frame included) steers it
+            ahead = [g for g in guides if (f <= g if forward else g <= f) and g in chain]
+            g = (min(ahead) if forward else max(ahead)) if ahead else None
+            node = ctx.add(Node(
+                f"body/pose/{f:06d}", fit_pose, STAGE,
+                inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": prev},
+                edits={"guide": guides[g]} if g is not None else {},
+                params=PoseFitParams(frame=f, energy=energy, guide_frame=g), frame=f,
+            ))
+            fits[f] = prev = Out(node.id)
+    bodies: dict[int, Out] = {}
+    sils: dict[int, Out] = {}
+    for f in indices:
+        b = ctx.add(Node(f"body/mesh/{f:06d}", posed_body, STAGE, inputs={"rig": Out(rig.id), "fit": fits[f]},
+                         params=PosedBodyParams(frame=f), frame=f))
+        bodies[f] = Out(b.id)
+        s = ctx.add(Node(f"body/silhouette/{f:06d}", body_silhouette, STAGE,
+                         inputs={"body": bodies[f], "rig": Out(rig.id), "camera": camera}, params=SilhouetteParams(frame=f), frame=f))
+        sils[f] = Out(s.id)
+    ctx.outputs[STAGE] = {"shape": Out(shape.id), "rig": Out(rig.id), "fits": fits, "bodies": bodies, "silhouettes": sils,
+                          "anchors": [a.frame for a in anchors], "guides": sorted(guides), "reference": ref.frame}
+    return True
+
+
+def _fit_stats(ctx: Context) -> tuple[list[int], dict[int, PoseFit]]:
+    o = ctx.outputs[STAGE]
+    frames = sorted(o["fits"])
+    return frames, {f: ctx.read(o["fits"][f], PoseFit) for f in frames}
+
+
+def export(ctx: Context, out_dir: Path) -> list[Path]:
+    """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json and a
+    contact sheet of the fitted silhouette over sampled frames."""
+    from tasks.body.export import camera_json, contact_sheet_overlay, motion_bvh, animated_gltf
+
+    o = ctx.outputs[STAGE]
+    d = out_dir / STAGE
+    d.mkdir(parents=True, exist_ok=True)
+    rig: Rig = ctx.read(o["rig"], Rig)
+    cam: Camera = ctx.read(ctx.outputs["ingest"]["camera"], Camera)
+    frames, fits = _fit_stats(ctx)
+    fps = float(ctx.outputs["ingest"].get("fps") or 25.0)
+    rot = np.stack([fits[f].rotvecs for f in frames])
+    trans = np.stack([fits[f].root_translation for f in frames])
+    (d / "motion.bvh").write_text(motion_bvh(rig, trans, rot, fps))
+    (d / "body.glb").write_bytes(animated_gltf(rig, trans, rot, fps))
+    (d / "camera.json").write_text(json.dumps(camera_json(cam, frames), indent=1))
+    shape: ShapeFit = ctx.read(o["shape"], ShapeFit)
+    (d / "shape.json").write_text(json.dumps(shape.shape.model_dump(mode="json"), indent=2))
+    (d / "fits.json").write_text(json.dumps({str(f): {"iou_fit": fits[f].iou, "energy": round(fits[f].energy, 2),
+                                                      "seconds": fits[f].seconds, "evaluations": fits[f].evaluations} for f in frames}, indent=1))
+    from tasks.ingest.contact import sample_frames
+
+    shown = sample_frames(frames)
+    sheet = contact_sheet_overlay([ctx.read(ctx.outputs["ingest"]["frames"][f], np.ndarray) for f in shown],
+                                  [ctx.read(o["silhouettes"][f], np.ndarray) for f in shown], shown)
+    write_png(d / "fit_sheet.png", sheet)
+    return [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json", d / "fit_sheet.png"]
+
+
+def metrics(ctx: Context) -> dict[str, float] | None:
+    from tasks.body.export import shape_errors
+    from tasks.metrics import joint_angle_errors_deg, mask_iou, mpjpe, pa_mpjpe
+    from tasks.body.joints import MAJOR_JOINTS
+
+    o = ctx.outputs[STAGE]
+    seg = ctx.outputs["segment"]
+    frames, fits = _fit_stats(ctx)
+    sil = {f: ctx.read(o["silhouettes"][f], np.ndarray) for f in frames}
+    iou_seg = [mask_iou(sil[f], ctx.read(seg["masks"][f], np.ndarray)) for f in frames]
+    secs = [fits[f].seconds for f in frames if fits[f].evaluations]
+    shape: ShapeFit = ctx.read(o["shape"], ShapeFit)
+    out: dict[str, Any] = {
+        "frames": len(frames),
+        "iou_seg_mean": round(float(np.mean(iou_seg)), 5),
+        "iou_seg_min": round(float(np.min(iou_seg)), 5),
+        "diverged_frames": [f for f, v in zip(frames, iou_seg) if v < DIVERGED_IOU],
+        "pose_s_per_frame": round(float(np.mean(secs)), 3) if secs else 0.0,
+        "pose_evals_per_frame": round(float(np.mean([fits[f].evaluations for f in frames if fits[f].evaluations] or [0])), 1),
+        "shape_s": shape.seconds,
+        "initial_pose_edits": len(o["anchors"]),
+        "pose_edits": len(o["guides"]),
+        "shape": shape.shape.model_dump(mode="json"),
+    }
+    synth = ctx.outputs.get("synth")
+    if synth is None:
+        return out
+    truth = {f: ctx.read(synth["masks"][f], np.ndarray) for f in frames}
+    iou_gt = [mask_iou(sil[f], truth[f]) for f in frames]
+    from tasks.synth.frame import BodyFrame
+
+    gt = {f: ctx.read(synth["bodies"][f], BodyFrame) for f in frames}
+    bodies = {f: ctx.read(o["bodies"][f], FittedBody) for f in frames}
+    mp = [mpjpe(bodies[f].joints, gt[f].joints) for f in frames]
+    pa = [pa_mpjpe(bodies[f].joints, gt[f].joints) for f in frames]
+    ang = np.stack([joint_angle_errors_deg(bodies[f].rotvecs, gt[f].rotvecs) for f in frames])  # N x J
+    rig: Rig = ctx.read(o["rig"], Rig)
+    from tasks.synth.frame import RestBody
+
+    rest: RestBody = ctx.read(synth["rest"], RestBody)
+    shp = shape_errors(rig, rest.vertices, rest.joints)
+    out |= {
+        "iou_gt_mean": round(float(np.mean(iou_gt)), 5),
+        "iou_gt_min": round(float(np.min(iou_gt)), 5),
+        "mpjpe_mm": round(float(np.mean(mp)), 2),
+        "pa_mpjpe_mm": round(float(np.mean(pa)), 2),
+        "mpjpe_mm_max": round(float(np.max(mp)), 2),
+        "joint_angle_deg_mean": round(float(ang[:, 1:].mean()), 3),
+        "joint_angle_deg": {n: round(float(ang[:, j].mean()), 3) for j, n in enumerate(MAJOR_JOINTS)},
+        **shp,
+    }
+    return out

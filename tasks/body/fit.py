@@ -1,0 +1,608 @@
+"""Body shape and pose from silhouettes (thesis ch. 4).
+
+- `initial_pose`: the user's initial pose Φα at a reference frame (a preset of the pose
+  library plus per-joint overrides, §4.4), aligned to the silhouette automatically: root
+  translation, rotation about the vertical and (through the root's depth) scale.
+- `estimate_shape`: E_shape = E_s + α E_h (Eq. 4.1-4.3) by Nelder-Mead, first over anny's
+  MACRO phenotypes, then over the MICRO local changes (§4.2.2), the reference pose refined
+  between the stages.
+- `fit_pose`: per frame E_pose = E_s + β E_t + γ E_i (Eq. 4.4-4.6) from the neighbouring
+  frame's pose (§4.3), the joints a keyframe edit pins guided towards it (§4.4).
+
+Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
+the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
+translation counts `trans_weight` rad per metre); E_i in metres of penetration summed over
+the proxy vertices (capsule proxies of the body parts, as SMPLify does).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from schemas.edits import PoseKeyframe
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.body.joints import JOINT_LIMITS, MAJOR_JOINTS, J, joint_index, within_limits
+from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
+from tasks.body.rig import Poser, Rig, RigParams, build_rig
+from tasks.body.silhouette import FitView, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
+from tasks.body.space import PoseSpace, make_space
+from tasks.camera import Camera
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------------------
+# results
+@dataclass(frozen=True)
+class PoseFit:
+    """A fitted pose of one frame: root_translation (3,) float32 [m]; rotvecs (J, 3) float32
+    [rad] (MAJOR_JOINTS order); frame; energy and its terms (E_s, E_t, E_i in their units,
+    see the module doc); iou of the proxy silhouette at the fitting resolution; evaluations
+    of the energy; seconds the fit took."""
+
+    root_translation: np.ndarray
+    rotvecs: np.ndarray
+    frame: int
+    energy: float
+    e_s: float
+    e_t: float
+    e_i: float
+    iou: float
+    evaluations: int
+    seconds: float
+
+    def pose(self) -> Pose:
+        return Pose(self.root_translation, self.rotvecs)
+
+
+@dataclass(frozen=True)
+class ShapeFit:
+    """The estimated shape and the reference frame's refined pose: shape; frame;
+    root_translation (3,) float32 [m]; rotvecs (J, 3) float32 [rad]; energies before and
+    after each stage (macro, micro); evaluations; seconds."""
+
+    shape: Shape
+    frame: int
+    root_translation: np.ndarray
+    rotvecs: np.ndarray
+    energy_initial: float
+    energy_macro: float
+    energy_micro: float
+    iou: float
+    evaluations: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class FittedBody:
+    """The fitted body of one frame (same fields as the synthetic BodyFrame): vertices,
+    normals (V, 3) float32 [m]; joints (J, 3) float32 [m]; root_translation (3,) float32
+    [m]; rotvecs (J, 3) float32 [rad]."""
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    joints: np.ndarray
+    root_translation: np.ndarray
+    rotvecs: np.ndarray
+
+
+# --------------------------------------------------------------------------------------
+# params
+class EnergyParams(TaskParams):
+    """The pose energy's constants (thesis §4.3.1) and the fitting resolution."""
+
+    fit_height: int = Field(default=540, ge=64, description="fitting resolution: the frame scaled to this height [px]")
+    floor: bool = Field(default=True, description="the actor stands on the world's z = 0 plane (synthetic scenes); False: root height free")
+    beta: float = Field(default=20.0, ge=0, description="weight of E_t [px per unit]; not given in the thesis")
+    delta: float = Field(default=2.5, gt=0, description="δ of Eq. 4.5")
+    gamma: float = Field(default=500.0, ge=0, description="γ of Eq. 4.6 [px per metre of penetration]")
+    trans_weight: float = Field(default=2.0, gt=0, description="root translation in E_t: rad per metre")
+    limit_weight: float = Field(default=1e4, ge=0, description="penalty [px per rad] for leaving a joint's limits")
+
+
+class PoseFitParams(TaskParams):
+    """Per-frame pose fit. `method`: 'blocks' (ours: Nelder-Mead per block of the kinematic
+    tree, root first, `sweeps` times) or 'nelder-mead' (the thesis: all parameters at once,
+    at most `maxiter` iterations, N <= 200 in §4.3.2)."""
+
+    frame: int = Field(ge=0)
+    energy: EnergyParams = EnergyParams()
+    method: Literal["blocks", "nelder-mead"] = "blocks"
+    maxiter: int = Field(default=200, ge=1, description="nelder-mead: iterations (thesis: N <= 200)")
+    sweeps: int = Field(default=2, ge=1, description="blocks: passes over the blocks")
+    block_evals: int = Field(default=40, ge=4, description="blocks: energy evaluations per block and pass")
+    step_rad: float = Field(default=0.12, gt=0, description="initial simplex step of a rotation parameter [rad]")
+    step_m: float = Field(default=0.04, gt=0, description="initial simplex step of a translation [m]")
+    guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
+
+
+class InitialPoseParams(TaskParams):
+    frame: int = Field(ge=0)
+    energy: EnergyParams = EnergyParams()
+    rig: RigParams = RigParams()
+    yaw_steps: int = Field(default=12, ge=1, description="rotations about the vertical tried before refining (30° apart)")
+    refine_evals: int = Field(default=120, ge=10, description="evaluations refining each of the three best turns")
+
+
+class ShapeFitParams(TaskParams):
+    """Shape estimation (thesis §4.2): α of Eq. 4.1, the MACRO and MICRO stages."""
+
+    frame: int = Field(ge=0)
+    energy: EnergyParams = EnergyParams()
+    rig: RigParams = RigParams()
+    alpha: float = Field(default=30.0, ge=0, description="α of Eq. 4.1")
+    macro: tuple[str, ...] = PHENOTYPES
+    macro_evals: int = Field(default=200, ge=10)
+    micro: tuple[str, ...] = MICRO_CHANGES
+    micro_evals: int = Field(default=400, ge=0)
+    pose: PoseFitParams = PoseFitParams(frame=0, sweeps=2, block_evals=60)
+
+
+# --------------------------------------------------------------------------------------
+# the energy of one frame
+class Target:
+    """The actor's silhouette at the fitting resolution and the camera that sees it."""
+
+    def __init__(self, mask: np.ndarray, camera: Camera, frame: int, fit_height: int) -> None:
+        m = np.asarray(mask)
+        if m.shape != (camera.height, camera.width):
+            raise InputError(f"mask of frame {frame}: expected shape ({camera.height}, {camera.width}), got {m.shape}")
+        self.view: FitView = fit_view(camera, frame, fit_height)
+        self.mask = downscale_mask(m, self.view)
+        ext = vertical_extent(self.mask)
+        if ext is None:
+            raise InputError(f"frame {frame}: the actor's mask is empty; a body cannot be fitted to it")
+        self.extent = ext
+        self.buf = np.zeros_like(self.mask)
+
+    def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        uv, _ = self.view.project(points)
+        tri = uv[faces]
+        a = (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1]) - (tri[:, 1, 1] - tri[:, 0, 1]) * (tri[:, 2, 0] - tri[:, 0, 0])
+        # a closed surface's silhouette is the union of its triangles facing one way
+        return rasterise(uv, faces[a > 0], self.view.width, self.view.height, self.buf)
+
+
+class PoseEnergy:
+    """E_pose(x) for a pose space, rig and target; x_ref is the smoothing term's reference."""
+
+    def __init__(self, rig: Rig, poser: Poser, space: PoseSpace, target: Target, params: EnergyParams,
+                 x_ref: np.ndarray | None, fixed: dict[int, float] | None = None) -> None:
+        self.rig, self.poser, self.space, self.target, self.p = rig, poser, space, target, params
+        self.x_ref = x_ref
+        self.fixed = fixed or {}
+        self.evals = 0
+        self.lo = JOINT_LIMITS[:, :, 0].astype(np.float64)
+        self.hi = JOINT_LIMITS[:, :, 1].astype(np.float64)
+        w = np.ones(space.size)
+        w[: space.n_trans] = params.trans_weight
+        self.t_weight = w
+
+    def pose(self, x: np.ndarray):
+        x = np.asarray(x, np.float64)
+        if self.fixed:
+            x = x.copy()
+            for i, v in self.fixed.items():
+                x[i] = v
+        t, r = self.space.to_pose(x, 0.0)
+        posed = self.poser.pose(t, r)
+        if self.space.floor:
+            lift = -posed.proxy[:, 2].min()
+            posed = type(posed)(joints=posed.joints + [0, 0, lift], proxy=posed.proxy + [0, 0, lift],
+                                cap_p0=posed.cap_p0 + [0, 0, lift], cap_p1=posed.cap_p1 + [0, 0, lift])
+            t = t + [0, 0, lift]
+        return x, t, r, posed
+
+    def terms(self, x: np.ndarray) -> tuple[float, float, float, float, np.ndarray]:
+        """(E, E_s, E_t, E_i, model silhouette) at parameters x."""
+        self.evals += 1
+        x, t, r, posed = self.pose(x)
+        sil = self.target.silhouette(posed.proxy, self.rig.proxy_faces)
+        e_s = float(mismatch(sil, self.target.mask))
+        e_t = 0.0
+        if self.x_ref is not None and self.p.beta > 0:
+            e_t = float(np.sum(np.expm1(self.p.delta * np.abs(x - self.x_ref) * self.t_weight)))
+        e_i = float(self.poser.penetration(posed).sum()) if self.p.gamma > 0 else 0.0
+        out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
+        e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
+        return e, e_s, e_t, e_i, sil
+
+    def __call__(self, x: np.ndarray) -> float:
+        return self.terms(x)[0]
+
+
+def _nelder_mead(fun, x0: np.ndarray, steps: np.ndarray, maxfev: int, maxiter: int | None = None) -> np.ndarray:
+    simplex = np.vstack([x0, x0 + np.diag(steps)])
+    res = minimize(fun, x0, method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "maxfev": maxfev, "maxiter": maxiter or maxfev, "xatol": 1e-4, "fatol": 0.5})
+    best = res.x if res.fun <= fun(x0) else x0
+    return np.asarray(best, np.float64)
+
+
+def _steps(space: PoseSpace, params: PoseFitParams) -> np.ndarray:
+    s = np.full(space.size, params.step_rad)
+    s[: space.n_trans] = params.step_m
+    return s
+
+
+def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, free: set[int] | None = None) -> np.ndarray:
+    """Minimise `energy` from x0 with the method of `params`, over the parameters in `free`
+    (all but the pinned ones by default)."""
+    space = energy.space
+    free = set(range(space.size)) - set(energy.fixed) if free is None else free
+    steps = _steps(space, params)
+    x = np.asarray(x0, np.float64).copy()
+    if params.method == "nelder-mead":
+        idx = np.asarray(sorted(free))
+        def sub(y: np.ndarray) -> float:
+            z = x.copy()
+            z[idx] = y
+            return energy(z)
+        y = _nelder_mead(sub, x[idx], steps[idx], maxfev=params.maxiter * 2, maxiter=params.maxiter)
+        x[idx] = y
+        return x
+    for _ in range(params.sweeps):
+        for block in space.blocks.values():
+            idx = np.asarray([i for i in block if i in free])
+            if not len(idx):
+                continue
+            base = x.copy()
+            def sub(y: np.ndarray, base=base, idx=idx) -> float:
+                z = base.copy()
+                z[idx] = y
+                return energy(z)
+            x[idx] = _nelder_mead(sub, x[idx], steps[idx], maxfev=params.block_evals)
+    return x
+
+
+# --------------------------------------------------------------------------------------
+# the initial pose
+def keyframe_rotvecs(edit: PoseKeyframe) -> np.ndarray:
+    """(J, 3) rotation vectors of a pose keyframe edit: its preset (if any) with its joint
+    overrides; InputError naming the edit for an unknown preset or joint or a rotation
+    outside the joint's limits."""
+    from tasks.synth.poses import POSES, preset
+
+    where = f"pose keyframe at frame {edit.frame}"
+    if edit.preset is not None and edit.preset not in POSES:
+        raise InputError(f"{where}: unknown preset {edit.preset!r}; the pose library has {', '.join(sorted(POSES))}")
+    r = preset(edit.preset) if edit.preset else np.zeros((J, 3), np.float32)
+    for name, vec in edit.joints.items():
+        try:
+            j = joint_index(name)
+        except InputError:
+            raise InputError(f"{where}: unknown joint {name!r}; valid joints are {', '.join(MAJOR_JOINTS)}") from None
+        r[j] = vec
+    ok = within_limits(r)
+    if not ok[1:].all():
+        bad = [MAJOR_JOINTS[j] for j in range(1, J) if not ok[j]]
+        j = MAJOR_JOINTS.index(bad[0])
+        lim = JOINT_LIMITS[j]
+        raise InputError(f"{where}: joint {bad[0]} rotation {np.round(r[j], 3).tolist()} is outside its limits "
+                         f"x {lim[0].tolist()}, y {lim[1].tolist()}, z {lim[2].tolist()} rad")
+    if edit.root_rotation is not None:
+        r[0] = edit.root_rotation
+    return r
+
+
+def _place(target: Target, poser: Poser, space: PoseSpace, x: np.ndarray, energy: EnergyParams) -> np.ndarray:
+    """Move the root so that the model's silhouette sits where the actor's is: on the floor
+    under the mask's lowest point (floor), or at the depth that gives the mask's height."""
+    view = target.view
+    ys, xs = np.nonzero(target.mask)
+    t, r = space.to_pose(x, 0.0)
+    posed = poser.pose(np.zeros(3), r)
+    Kinv = np.linalg.inv(view.K)
+    if space.floor:
+        u = np.array([xs.mean(), ys.max() + 0.5, 1.0])
+        d = view.R.T @ (Kinv @ u)
+        c = -view.R.T @ view.t
+        s = -c[2] / d[2] if abs(d[2]) > 1e-9 else 5.0
+        foot = c + s * d
+        low = posed.proxy[posed.proxy[:, 2] < posed.proxy[:, 2].min() + 0.05].mean(axis=0)
+        x = x.copy()
+        x[0], x[1] = foot[0] - low[0], foot[1] - low[1]
+        return x
+    h_px = ys.max() - ys.min() + 1
+    span = posed.proxy[:, 2].max() - posed.proxy[:, 2].min()
+    depth = view.K[1, 1] * span / max(h_px, 1)
+    u = np.array([xs.mean(), ys.mean(), 1.0])
+    ray = view.R.T @ (Kinv @ u)
+    c = -view.R.T @ view.t
+    centre = posed.proxy.mean(axis=0)
+    p = c + depth * ray  # K^-1 u has camera depth 1, so this point lies `depth` in front of the camera
+    x = x.copy()
+    x[:3] = p - centre
+    return x
+
+
+def _upright(camera_R: np.ndarray) -> Rotation:
+    """The rotation that stands anny's Z-up body upright in front of a camera whose world has
+    no floor (its image 'up' is -y of the camera): body Z -> camera -y, body front (-Y) -> camera -z."""
+    up = -camera_R[1]
+    toward = -camera_R[2]  # from the scene to the camera
+    front = toward - up * (toward @ up)
+    front /= np.linalg.norm(front)
+    left = np.cross(up, -front)  # body +X
+    M = np.stack([left, -front, up], axis=1)  # columns: images of body X, Y, Z
+    return Rotation.from_matrix(M)
+
+
+def _stature_phenotype(body: BodyModel, target: Target, floor: bool, rig_params: RigParams) -> Shape:
+    """The average body with the `height` phenotype that matches the actor's height in the
+    image, when the floor fixes the depth (the mask's top and bottom rows back-projected
+    onto the vertical through the feet); otherwise the average body."""
+    if not floor:
+        return Shape()
+    view = target.view
+    ys, xs = np.nonzero(target.mask)
+    Kinv = np.linalg.inv(view.K)
+    c = -view.R.T @ view.t
+    d_foot = view.R.T @ (Kinv @ np.array([xs.mean(), ys.max() + 1.0, 1.0]))
+    if abs(d_foot[2]) < 1e-9 or -c[2] / d_foot[2] <= 0:
+        return Shape()
+    foot = c + (-c[2] / d_foot[2]) * d_foot
+    d_top = view.R.T @ (Kinv @ np.array([xs[ys == ys.min()].mean(), ys.min(), 1.0]))
+    # the point of the top ray nearest the vertical line through the foot
+    horiz = np.array([d_top[0], d_top[1], 0.0])
+    s = float(np.dot(foot[:2] - c[:2], horiz[:2]) / max(np.dot(horiz[:2], horiz[:2]), 1e-12))
+    stature = float(c[2] + s * d_top[2])
+    lo, hi = (build_rig(body, Shape(macro={"height": h}), rig_params).stature for h in (0.2, 0.8))
+    h = float(np.clip(0.2 + 0.6 * (stature - lo) / max(hi - lo, 1e-6), 0.0, 1.0))
+    return Shape(macro={"height": round(h, 4)})
+
+
+@task(version=1)
+def initial_pose(mask: np.ndarray, camera: Camera, body: BodyModel, edit: PoseKeyframe, params: InitialPoseParams) -> PoseFit:
+    """Φα at `params.frame`: the edit's pose on the average body scaled to the actor's
+    height, its root placed, turned (`yaw_steps` candidates about the vertical, the best
+    three refined, unless the edit gives the root rotation) and refined to the silhouette.
+    mask: (H, W) bool at the camera's size."""
+    t0 = time.perf_counter()
+    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    rig = build_rig(body, _stature_phenotype(body, target, params.energy.floor, params.rig), params.rig)
+    poser = Poser(rig)
+    space = make_space(rig.heads, params.energy.floor)
+    r = keyframe_rotvecs(edit).astype(np.float64)
+    root = Rotation.from_rotvec(r[0])
+    if not params.energy.floor:
+        root = _upright(camera.R[params.frame]) * root
+    yaws = [0.0] if edit.root_rotation is not None else list(np.arange(params.yaw_steps) * 2 * np.pi / params.yaw_steps)
+    no_smooth = params.energy.model_copy(update={"beta": 0.0})
+    en = PoseEnergy(rig, poser, space, target, no_smooth, None)
+    up = np.array([0, 0, 1.0]) if params.energy.floor else -camera.R[params.frame][1]
+    cands = []
+    for yaw in yaws:
+        rr = r.copy()
+        rr[0] = (Rotation.from_rotvec(up * yaw) * root).as_rotvec()
+        x = _place(target, poser, space, space.from_pose(np.zeros(3), rr), params.energy)
+        cands.append((en(x), x))
+    cands.sort(key=lambda c: c[0])
+    # refine where the body stands and how it is turned (and, without a floor, how far away)
+    blk = np.asarray(space.blocks["root"])
+    steps = np.r_[np.full(space.n_trans, 0.05), np.full(3, 0.15)]
+    best = None
+    for _, x in cands[:3]:
+        def sub(y: np.ndarray, x=x) -> float:
+            z = x.copy()
+            z[blk] = y
+            return en(z)
+        x = x.copy()
+        x[blk] = _nelder_mead(sub, x[blk], steps, maxfev=params.refine_evals)
+        e = en(x)
+        if best is None or e < best[0]:
+            best = (e, x)
+    assert best is not None
+    return _result(en, best[1], params.frame, en.evals, time.perf_counter() - t0)
+
+
+def _result(en: PoseEnergy, x: np.ndarray, frame: int, evals: int, seconds: float) -> PoseFit:
+    e, e_s, e_t, e_i, sil = en.terms(x)
+    _, t, r, _ = en.pose(x)
+    return PoseFit(root_translation=t.astype(np.float32), rotvecs=r.astype(np.float32), frame=frame, energy=e, e_s=e_s,
+                   e_t=e_t, e_i=e_i, iou=round(iou(sil, en.target.mask), 6), evaluations=evals, seconds=round(seconds, 3))
+
+
+# --------------------------------------------------------------------------------------
+# shape
+class ShapeEnergy:
+    """E_shape = E_s + α E_h (Eq. 4.1) of shape parameters at a fixed pose."""
+
+    def __init__(self, body: BodyModel, rig: Rig, target: Target, pose: Pose, floor: bool, alpha: float,
+                 base: Shape, names: tuple[str, ...], kind: str) -> None:
+        self.body, self.rig, self.target, self.pose, self.floor, self.alpha = body, rig, target, pose, floor, alpha
+        self.base, self.names, self.kind = base, names, kind
+        self.evals = 0
+
+    def shape(self, y: np.ndarray) -> Shape:
+        lo, hi = (0.0, 1.0) if self.kind == "macro" else LOCAL_CHANGE_RANGE
+        vals = {k: float(np.clip(v, lo, hi)) for k, v in zip(self.names, y)}
+        if self.kind == "macro":
+            return Shape(macro={**self.base.macro, **vals}, micro=self.base.micro)
+        return Shape(macro=self.base.macro, micro={**self.base.micro, **vals})
+
+    def __call__(self, y: np.ndarray) -> float:
+        self.evals += 1
+        lo, hi = (0.0, 1.0) if self.kind == "macro" else LOCAL_CHANGE_RANGE
+        out = float(np.sum(np.maximum(y - hi, 0) + np.maximum(lo - y, 0)))
+        v = self.body.forward(self.shape(y), [self.pose]).vertices[0].astype(np.float64)
+        if self.floor:
+            v[:, 2] -= v[:, 2].min()
+        sil = self.target.silhouette(v[self.rig.proxy_index], self.rig.proxy_faces)
+        return float(mismatch(sil, self.target.mask)) + self.alpha * height_mismatch(sil, self.target.extent) + 1e4 * out
+
+
+@task(version=1)
+def estimate_shape(init: PoseFit, mask: np.ndarray, camera: Camera, body: BodyModel, params: ShapeFitParams) -> ShapeFit:
+    """The body shape at the reference frame: MACRO phenotypes, the pose refined, MICRO local
+    changes, the pose refined again. mask: (H, W) bool at the camera's size."""
+    t0 = time.perf_counter()
+    unknown = [k for k in params.micro if k not in body.config.micro]
+    if unknown:
+        raise InputError(f"shape micro parameters {unknown} are not in the body model's local changes")
+    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    shape = _stature_phenotype(body, target, params.energy.floor, params.rig)
+    pose = init.pose()
+    rig = build_rig(body, shape, params.rig)
+    evals = 0
+
+    def stage(kind: str, names: tuple[str, ...], budget: int, start: float) -> None:
+        nonlocal shape, evals
+        base = shape
+        en = ShapeEnergy(body, rig, target, pose, params.energy.floor, params.alpha, base, names, kind)
+        y0 = np.asarray([base.macro.get(k, 0.5) if kind == "macro" else base.micro.get(k, 0.0) for k in names])
+        y = _nelder_mead(en, y0, np.full(len(names), start), maxfev=budget)
+        shape = en.shape(y)
+        evals += en.evals
+
+    def e_shape() -> float:
+        return ShapeEnergy(body, rig, target, pose, params.energy.floor, params.alpha, shape, (), "macro")(np.zeros(0))
+
+    def refine() -> None:
+        nonlocal rig, pose, evals
+        rig = build_rig(body, shape, params.rig)
+        poser = Poser(rig)
+        space = make_space(rig.heads, params.energy.floor)
+        en = PoseEnergy(rig, poser, space, target, params.energy.model_copy(update={"beta": 0.0}), None)
+        x = optimise_pose(en, space.from_pose(pose.root_translation, pose.rotvecs), params.pose)
+        _, t, r, _ = en.pose(x)
+        pose = Pose(t.astype(np.float32), r.astype(np.float32))
+        evals += en.evals
+
+    e0 = e_shape()
+    if params.macro:
+        stage("macro", params.macro, params.macro_evals, 0.15)
+    refine()
+    e_macro = e_shape()
+    if params.micro and params.micro_evals:
+        stage("micro", params.micro, params.micro_evals, 0.4)
+        refine()
+    e_micro = e_shape()
+    shape = Shape(macro={k: round(v, 4) for k, v in shape.macro.items()}, micro={k: round(v, 4) for k, v in shape.micro.items()})
+    rig = build_rig(body, shape, params.rig)
+    sil = target.silhouette(Poser(rig).pose(pose.root_translation, pose.rotvecs).proxy, rig.proxy_faces)
+    return ShapeFit(shape=shape, frame=params.frame, root_translation=pose.root_translation, rotvecs=pose.rotvecs,
+                    energy_initial=e0, energy_macro=e_macro, energy_micro=e_micro, iou=round(iou(sil, target.mask), 6),
+                    evaluations=evals, seconds=round(time.perf_counter() - t0, 3))
+
+
+@task(version=1)
+def make_rig(fit: ShapeFit, body: BodyModel, params: RigParams) -> Rig:
+    """The fitting rig of the estimated shape (fixed for the rest of the sequence)."""
+    return build_rig(body, fit.shape, params)
+
+
+# --------------------------------------------------------------------------------------
+# per-frame pose
+def _guide(space: PoseSpace, edit: PoseKeyframe | None) -> dict[int, float]:
+    """Parameter values a per-joint keyframe pins: {parameter index: value}."""
+    if edit is None:
+        return {}
+    r = keyframe_rotvecs(edit).astype(np.float64)
+    names = list(edit.joints) + (["root"] if edit.root_rotation is not None else [])
+    if edit.preset is not None:  # a whole pose: every joint but the root, which is found
+        names = [n for n in MAJOR_JOINTS[1:]] + (["root"] if edit.root_rotation is not None else [])
+    x = space.from_pose(np.zeros(3), r)
+    out: dict[int, float] = {}
+    for name in names:
+        for i in space.indices(name):
+            out[i] = float(x[i])
+    return out
+
+
+@task(version=1)
+def fit_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, params: PoseFitParams,
+             guide: PoseKeyframe | None = None) -> PoseFit:
+    """The pose of frame `params.frame`, started from the neighbouring frame's `prev`.
+
+    With `guide`, a keyframe edit at `params.guide_frame` (this frame or one further along the
+    chain), the joints it names are steered towards it: the smoothing term's reference for
+    them is the linear interpolation between `prev` and the keyframe, reaching the keyframe
+    at its frame, where they are pinned (thesis §4.4). mask: (H, W) bool."""
+    t0 = time.perf_counter()
+    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    poser = Poser(rig)
+    space = make_space(rig.heads, params.energy.floor)
+    x_prev = space.from_pose(prev.root_translation, prev.rotvecs)
+    x_ref = x_prev.copy()
+    fixed: dict[int, float] = {}
+    pins = _guide(space, guide)
+    if pins:
+        if params.guide_frame is None:
+            raise InputError("fit_pose: a guide keyframe needs params.guide_frame")
+        gap = abs(params.guide_frame - params.frame)
+        for i, v in pins.items():
+            if gap == 0:
+                fixed[i] = v
+            else:
+                x_ref[i] = x_prev[i] + (v - x_prev[i]) / (gap + 1)
+    en = PoseEnergy(rig, poser, space, target, params.energy, x_ref, fixed)
+    x0 = x_ref.copy()
+    for i, v in fixed.items():
+        x0[i] = v
+    x = optimise_pose(en, x0, params)
+    return _result(en, x, params.frame, en.evals, time.perf_counter() - t0)
+
+
+class ReferencePoseParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+@task(version=1)
+def reference_pose(fit: ShapeFit, params: ReferencePoseParams) -> PoseFit:
+    """The reference frame's pose (refined with the shape) as the start of its chains."""
+    return PoseFit(root_translation=fit.root_translation, rotvecs=fit.rotvecs, frame=fit.frame, energy=0.0, e_s=0.0,
+                   e_t=0.0, e_i=0.0, iou=fit.iou, evaluations=0, seconds=0.0)
+
+
+class PosedBodyParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 area-weighted unit vertex normals."""
+    v = vertices.astype(np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+@task(version=1)
+def posed_body(rig: Rig, fit: PoseFit, params: PosedBodyParams) -> FittedBody:
+    """The full body mesh in a fitted pose (what later stages light, dress and composite)."""
+    poser = Poser(rig)
+    v = poser.full(fit.root_translation, fit.rotvecs)
+    GR_joints = poser.pose(fit.root_translation, fit.rotvecs).joints
+    return FittedBody(vertices=v, normals=vertex_normals(v, rig.faces), joints=GR_joints.astype(np.float32),
+                      root_translation=fit.root_translation, rotvecs=fit.rotvecs)
+
+
+class SilhouetteParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+@task(version=1)
+def body_silhouette(body: FittedBody, rig: Rig, camera: Camera, params: SilhouetteParams) -> np.ndarray:
+    """(H, W) bool: the full mesh's silhouette at the camera's resolution."""
+    view = fit_view(camera, params.frame, camera.height)
+    uv, _ = view.project(body.vertices.astype(np.float64))
+    return rasterise(uv, rig.faces, view.width, view.height).astype(bool)
+
+
+__all__ = [
+    "EnergyParams", "FittedBody", "InitialPoseParams", "PoseEnergy", "PoseFit", "PoseFitParams", "ShapeFit", "ShapeFitParams",
+    "Target", "body_silhouette", "estimate_shape", "fit_pose", "initial_pose", "keyframe_rotvecs", "make_rig", "optimise_pose",
+    "posed_body", "reference_pose", "ReferencePoseParams",
+]

@@ -1,0 +1,258 @@
+"""The shaped body as a fast rig: numpy forward kinematics and linear blend skinning of the
+22 major joints, a decimated proxy mesh for silhouettes, and capsules for self-contact.
+
+Once the shape is fixed (thesis §4.2: "the estimated body shape parameters can be kept
+constant"), posing needs no anny call: every anny bone that a pose leaves at identity
+moves with its nearest driven ancestor, so the skinning collapses onto the MAJOR_JOINTS.
+anny's "local-ref" deltas rotate a bone about its rest head in world-aligned axes carried
+by its parent, so the rigid motion of joint c is G_c(x) = G_p(h_c + R_c (x - h_c)), and
+the root's is G_0(x) = R_0 x + t. Matches anny's own forward pass to 0.1 mm on average, a few mm at worst (tested).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from tasks.body.joints import INDEX, MAJOR_JOINTS, PARENTS, J
+from tasks.body.model import BodyModel, Pose, Shape
+
+#: Body parts that touch at rest (joints and the torso's own segments): their capsules do not
+#: count each other's vertices as interpenetration.
+_TORSO = ("root", "spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "clavicle.L", "clavicle.R")
+_TOUCHING = [
+    *[(a, b) for a in _TORSO for b in _TORSO],
+    ("head", "neck01"), ("head", "spine01"), ("head", "clavicle.L"), ("head", "clavicle.R"),
+    *[(f"upperarm01.{s}", t) for s in "LR" for t in (f"clavicle.{s}", "spine01", "spine02", "neck01")],
+    *[(f"upperleg01.{s}", t) for s in "LR" for t in ("root", "spine05", "spine04", "upperleg01.L", "upperleg01.R")],
+]
+
+
+class RigParams(TaskParams):
+    """How the fitting rig is built from the shaped body."""
+
+    proxy_faces: int = Field(default=3000, ge=200, description="triangles of the decimated silhouette proxy (anny: 27,420)")
+    capsule_quantile: float = Field(default=0.25, gt=0, lt=1, description="capsule radius: this quantile of a part's vertex distances to its bone, so capsules stay inside the skin")
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A shaped body ready to pose.
+
+    vertices (V, 3) float32 [m] rest-pose surface; faces (F, 3) int32; heads (J, 3) float32
+    [m] rest joint heads; weights (V, J) float32 skinning weights onto MAJOR_JOINTS (rows sum
+    to 1); body_part (V,) int8 dominant major joint; proxy_index (P,) int32 the vertices the
+    silhouette proxy uses; proxy_faces (Q, 3) int32 its triangles (indices into proxy_index);
+    capsules: cap_joint (C,) int8 the joint that carries each, cap_p0, cap_p1 (C, 3) float32
+    rest end points [m], cap_radius (C,) float32 [m]; cap_ignore (J, J) bool: pairs of parts
+    that touch at rest and do not count as interpenetrating. shape: the body shape."""
+
+    shape: Shape
+    vertices: np.ndarray
+    faces: np.ndarray
+    heads: np.ndarray
+    weights: np.ndarray
+    body_part: np.ndarray
+    proxy_index: np.ndarray
+    proxy_faces: np.ndarray
+    cap_joint: np.ndarray
+    cap_p0: np.ndarray
+    cap_p1: np.ndarray
+    cap_radius: np.ndarray
+    cap_ignore: np.ndarray
+
+    @property
+    def stature(self) -> float:
+        """Rest-pose height [m] (top of the head to the soles)."""
+        return float(self.vertices[:, 2].max() - self.vertices[:, 2].min())
+
+
+def major_weights(body: BodyModel) -> np.ndarray:
+    """(V, J) float32: anny's skinning weights summed onto the major joint each bone follows."""
+    w = body.model.vertex_bone_weights.cpu().numpy().astype(np.float64)
+    idx = body.model.vertex_bone_indices.cpu().numpy()
+    parents = list(body.model.bone_parents)
+    major = {body.bone_labels.index(n): i for i, n in enumerate(MAJOR_JOINTS)}
+
+    def to_major(b: int) -> int:
+        while b not in major and b >= 0:
+            b = parents[b] if parents[b] is not None else -1
+        return major.get(b, 0)
+
+    table = np.asarray([to_major(b) for b in range(len(body.bone_labels))])
+    out = np.zeros((w.shape[0], J))
+    np.add.at(out, (np.repeat(np.arange(w.shape[0])[:, None], w.shape[1], 1), table[idx]), w)
+    out /= np.maximum(out.sum(1, keepdims=True), 1e-12)
+    return out.astype(np.float32)
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A quadric-decimated copy of the mesh whose vertices are a subset of the original ones:
+    (P,) int32 original vertex index per proxy vertex, (Q, 3) int32 proxy triangles."""
+    import fast_simplification
+
+    reduction = float(np.clip(1.0 - target_faces / len(faces), 0.0, 0.99))
+    pts, tri = fast_simplification.simplify(vertices.astype(np.float32), faces.astype(np.int32), target_reduction=reduction)
+    _, index = cKDTree(vertices).query(pts)
+    index = index.astype(np.int32)
+    # snapping can merge two proxy vertices onto one original: drop the triangles that collapse
+    uniq, inverse = np.unique(index, return_inverse=True)
+    tri = inverse[tri]
+    keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    return uniq.astype(np.int32), tri[keep].astype(np.int32)
+
+
+def _point_segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distances (P, C) of points x (P, 3) to segments a-b (C, 3)."""
+    ab = b - a
+    t = np.einsum("pcj,cj->pc", x[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
+    t = np.clip(t, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(x[:, None, :] - closest, axis=-1)
+
+
+def _capsules(vertices: np.ndarray, heads: np.ndarray, part: np.ndarray, quantile: float):
+    children = {j: [c for c in range(J) if PARENTS[c] == j] for j in range(J)}
+    joint, p0, p1, radius = [], [], [], []
+    for j, name in enumerate(MAJOR_JOINTS):
+        verts = vertices[part == j]
+        if len(verts) < 8:
+            continue
+        kids = children[j]
+        if name == "root":  # the pelvis: between the hips
+            a = heads[INDEX["upperleg01.L"]]
+            b = heads[INDEX["upperleg01.R"]]
+        elif kids:
+            a, b = heads[j], heads[kids[0]] if len(kids) == 1 else heads[INDEX["neck01"]] if name == "spine01" else heads[kids[0]]
+        else:  # a terminal part (head, hands, feet): from the head of the bone to its farthest vertex
+            a = heads[j]
+            b = verts[np.argmax(np.linalg.norm(verts - a, axis=1))]
+            b = a + 0.8 * (b - a)
+        d = _point_segment_distance(verts, a[None], b[None])[:, 0]
+        joint.append(j)
+        p0.append(a)
+        p1.append(b)
+        radius.append(float(np.quantile(d, quantile)))
+    return (np.asarray(joint, np.int8), np.asarray(p0, np.float32), np.asarray(p1, np.float32),
+            np.asarray(radius, np.float32))
+
+
+def cap_ignore_table() -> np.ndarray:
+    """(J, J) bool: pairs of body parts exempt from the interpenetration term."""
+    out = np.eye(J, dtype=bool)
+    for j in range(J):
+        if PARENTS[j] >= 0:
+            out[j, PARENTS[j]] = out[PARENTS[j], j] = True
+    for a, b in _TOUCHING:
+        out[INDEX[a], INDEX[b]] = out[INDEX[b], INDEX[a]] = True
+    return out
+
+
+def build_rig(body: BodyModel, shape: Shape, params: RigParams) -> Rig:
+    """The rig of `shape`: one anny forward pass at rest, decimation, capsules."""
+    rest = body.forward(shape, [Pose.rest()])
+    verts = rest.vertices[0]
+    heads = rest.joints[0]
+    part = body.body_part
+    index, tri = decimate(verts, body.faces, params.proxy_faces)
+    cj, c0, c1, cr = _capsules(verts, heads, part, params.capsule_quantile)
+    return Rig(shape=shape, vertices=verts, faces=body.faces, heads=heads, weights=major_weights(body), body_part=part,
+               proxy_index=index, proxy_faces=tri, cap_joint=cj, cap_p0=c0, cap_p1=c1, cap_radius=cr,
+               cap_ignore=cap_ignore_table())
+
+
+def joint_transforms(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid motions rest -> posed of the J major joints: rotations (J, 3, 3) and translations
+    (J, 3) [m], so that a rest point x of joint j goes to R[j] x + t[j]."""
+    r = np.asarray(rotvecs, np.float64)
+    if r.shape != (J, 3):
+        raise InputError(f"rotvecs must have shape ({J}, 3), got {r.shape}")
+    local = Rotation.from_rotvec(r).as_matrix()
+    h = np.asarray(heads, np.float64)
+    GR = np.empty((J, 3, 3))
+    Gt = np.empty((J, 3))
+    for j in range(J):  # MAJOR_JOINTS lists every parent before its children
+        p = PARENTS[j]
+        if p < 0:
+            GR[j] = local[j]
+            Gt[j] = np.asarray(root_translation, np.float64) + h[j] - local[j] @ h[j]
+        else:
+            GR[j] = GR[p] @ local[j]
+            Gt[j] = GR[p] @ (h[j] - local[j] @ h[j]) + Gt[p]
+    return GR, Gt
+
+
+def skin(points: np.ndarray, weights: np.ndarray, GR: np.ndarray, Gt: np.ndarray) -> np.ndarray:
+    """Linear blend skinning of rest `points` (P, 3) with `weights` (P, J): (P, 3) float64."""
+    M = np.einsum("pj,jab->pab", weights, GR)  # blended rotations, P x 3 x 3
+    return np.einsum("pab,pb->pa", M, points) + weights @ Gt
+
+
+@dataclass(frozen=True)
+class Posed:
+    """The rig in one pose: joints (J, 3), proxy vertices (P, 3), capsule ends (C, 3) x 2, [m]."""
+
+    joints: np.ndarray
+    proxy: np.ndarray
+    cap_p0: np.ndarray
+    cap_p1: np.ndarray
+
+
+class Poser:
+    """Poses one rig fast (the float64 rest data of the proxy cached)."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.heads = rig.heads.astype(np.float64)
+        self.proxy_rest = rig.vertices[rig.proxy_index].astype(np.float64)
+        self.proxy_w = rig.weights[rig.proxy_index].astype(np.float64)
+        self.proxy_part = rig.body_part[rig.proxy_index].astype(np.int64)
+        self.cap_joint = rig.cap_joint.astype(np.int64)
+        self.c0 = rig.cap_p0.astype(np.float64)
+        self.c1 = rig.cap_p1.astype(np.float64)
+        # per proxy vertex, the capsules it may penetrate (not its own part nor touching ones)
+        self.cap_mask = ~rig.cap_ignore[self.proxy_part][:, self.cap_joint]  # P x C
+        self.cap_radius = rig.cap_radius.astype(np.float64)
+        # a vertex farther than this from a capsule's midpoint cannot be inside it
+        self.cap_reach = np.linalg.norm(self.c1 - self.c0, axis=1) / 2 + self.cap_radius
+
+    def pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> Posed:
+        GR, Gt = joint_transforms(self.heads, root_translation, rotvecs)
+        joints = np.einsum("jab,jb->ja", GR, self.heads) + Gt
+        proxy = skin(self.proxy_rest, self.proxy_w, GR, Gt)
+        cj = self.cap_joint
+        p0 = np.einsum("cab,cb->ca", GR[cj], self.c0) + Gt[cj]
+        p1 = np.einsum("cab,cb->ca", GR[cj], self.c1) + Gt[cj]
+        return Posed(joints=joints, proxy=proxy, cap_p0=p0, cap_p1=p1)
+
+    def full(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> np.ndarray:
+        """(V, 3) float32: every vertex of the body in this pose."""
+        GR, Gt = joint_transforms(self.heads, root_translation, rotvecs)
+        return skin(self.rig.vertices.astype(np.float64), self.rig.weights.astype(np.float64), GR, Gt).astype(np.float32)
+
+    def penetration(self, posed: Posed) -> np.ndarray:
+        """(P,) float64 [m]: how deep each proxy vertex lies inside a capsule of another,
+        non-touching body part (0 outside), the thesis' d_p of Eq. 4.6."""
+        from scipy.spatial.distance import cdist
+
+        out = np.zeros(len(posed.proxy))
+        mid = (posed.cap_p0 + posed.cap_p1) / 2
+        vi, ci = np.nonzero((cdist(posed.proxy, mid) < self.cap_reach[None]) & self.cap_mask)
+        if not len(vi):
+            return out
+        a, b = posed.cap_p0[ci], posed.cap_p1[ci]
+        x = posed.proxy[vi]
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", x - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+        depth = self.cap_radius[ci] - np.linalg.norm(x - (a + t[:, None] * ab), axis=1)
+        np.maximum.at(out, vi, np.maximum(depth, 0.0))
+        return out
+
+
+__all__ = ["Posed", "Poser", "Rig", "RigParams", "build_rig", "cap_ignore_table", "decimate", "joint_transforms", "major_weights", "skin"]

@@ -1,0 +1,240 @@
+"""Shape and pose from silhouettes: the fast rig, silhouettes, energies, the fits, the edits
+and the exports, on small synthetic views built here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.edits import PoseKeyframe
+from schemas.errors import InputError
+from tasks.body.joints import INDEX, J
+from tasks.body.model import Pose, Shape
+from tasks.camera import Camera
+
+SHAPE = Shape(macro={"gender": 0.3, "height": 0.6, "weight": 0.4})
+
+
+def _camera(w: int = 320, h: int = 240, frames: int = 4) -> Camera:
+    from tasks.synth.recipes import look_at
+
+    R, t = look_at(np.array([0.0, -5.0, 1.0]), np.array([0.0, 0.0, 0.95]))
+    f = (w / 2) / np.tan(np.radians(22.5))
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    return Camera(K=np.repeat(K[None], frames, 0), R=np.repeat(R[None], frames, 0), t=np.repeat(t[None], frames, 0), width=w, height=h)
+
+
+@pytest.fixture(scope="module")
+def rig(body):
+    from tasks.body.rig import RigParams, build_rig
+
+    return build_rig(body, SHAPE, RigParams())
+
+
+def _truth_mask(rig, cam: Camera, frame: int, t: np.ndarray, r: np.ndarray) -> np.ndarray:
+    from tasks.body.rig import Poser
+    from tasks.body.silhouette import fit_view, rasterise
+
+    v = Poser(rig).full(t, r).astype(np.float64)
+    v[:, 2] -= v[:, 2].min()
+    view = fit_view(cam, frame, cam.height)
+    uv, _ = view.project(v)
+    return rasterise(uv, rig.faces, cam.width, cam.height).astype(bool)
+
+
+def test_rig_matches_anny_forward(body, rig):
+    from tasks.body.rig import Poser
+
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        r = rng.normal(0, 0.3, (J, 3)).astype(np.float32)
+        t = rng.normal(0, 0.2, 3).astype(np.float32)
+        ref = body.forward(SHAPE, [Pose(t, r)])
+        poser = Poser(rig)
+        err = np.linalg.norm(poser.full(t, r) - ref.vertices[0], axis=1)  # m
+        assert err.mean() < 3e-4 and err.max() < 6e-3
+        assert np.abs(poser.pose(t, r).joints - ref.joints[0]).max() < 1e-5
+    assert np.allclose(rig.weights.sum(1), 1, atol=1e-5)
+    assert 1.4 < rig.stature < 2.1
+
+
+def test_proxy_silhouette_agrees_with_the_full_mesh(rig):
+    from tasks.body.rig import Poser
+    from tasks.body.silhouette import fit_view, iou, rasterise
+
+    cam = _camera(480, 360)
+    view = fit_view(cam, 0, 360)
+    poser = Poser(rig)
+    r = np.zeros((J, 3))
+    r[INDEX["upperarm01.L"]] = (0, -0.9, 0)
+    posed = poser.pose(np.zeros(3), r)
+    full = rasterise(view.project(poser.full(np.zeros(3), r).astype(np.float64))[0], rig.faces, view.width, view.height).copy()
+    proxy = rasterise(view.project(posed.proxy)[0], rig.proxy_faces, view.width, view.height)
+    assert full.sum() > 3000
+    assert iou(full, proxy) > 0.95
+    assert len(rig.proxy_faces) < len(rig.faces) / 5
+
+
+def test_fit_view_scales_the_camera():
+    from tasks.body.silhouette import fit_view
+
+    cam = _camera(640, 480)
+    v = fit_view(cam, 1, 240)
+    assert (v.width, v.height) == (320, 240)
+    p = np.array([[0.1, 0.2, 1.0]])
+    full_uv, _ = cam.project(p, 1)
+    uv, _ = v.project(p)
+    assert np.allclose(uv, full_uv * 0.5)
+
+
+def test_interpenetration_proxies_against_a_mesh_inside_test(rig):
+    """E_i's capsules agree with a mesh inside test (the convex hull of the rest torso):
+    nothing inside for the library's poses or an arm beside the body, more and deeper as the
+    arm swings into the torso."""
+    import trimesh
+
+    from tasks.body.rig import Poser
+    from tasks.synth.poses import preset
+
+    poser = Poser(rig)
+    for name in ("a_pose", "t_pose", "mountain", "arms_up", "warrior2"):
+        assert poser.penetration(poser.pose(np.zeros(3), preset(name))).sum() < 0.01, name
+    torso = np.isin(rig.body_part, [INDEX[n] for n in ("spine05", "spine04", "spine03", "spine02")])
+    hull = trimesh.Trimesh(rig.vertices[torso]).convex_hull
+    arm = np.isin(rig.body_part[rig.proxy_index], [INDEX["upperarm01.L"], INDEX["lowerarm01.L"]])
+    depths, inside = [], []
+    for ang in (0.0, 0.5, 0.9, 1.1):  # +Y lowers the left arm from the A-pose into the torso
+        r = np.zeros((J, 3))
+        r[INDEX["upperarm01.L"]] = (0, ang, 0)
+        posed = poser.pose(np.zeros(3), r)
+        depths.append(poser.penetration(posed).sum())
+        inside.append(hull.contains(posed.proxy[arm]).mean())
+    assert depths[0] == depths[1] == 0 and inside[0] == inside[1] == 0
+    assert depths[3] > depths[2] > 0.05
+    assert inside[3] > inside[2] > 0.1
+
+
+def test_pose_space_round_trip_and_excluded_twists(rig):
+    from tasks.body.space import make_space
+
+    space = make_space(rig.heads, floor=True)
+    assert 45 <= space.size <= 55  # the thesis used 53 DOF
+    x = np.random.default_rng(0).normal(0, 0.2, space.size)
+    t, r = space.to_pose(x, 0.3)
+    assert t[2] == pytest.approx(0.3)
+    assert np.allclose(space.from_pose(t, r), x, atol=1e-9)
+    # a forearm cannot twist about its own bone
+    d = rig.heads[INDEX["wrist.L"]] - rig.heads[INDEX["lowerarm01.L"]]
+    idx = space.indices("lowerarm01.L")
+    y = np.zeros(space.size)
+    y[idx] = 1.0
+    assert abs(np.dot(space.to_pose(y)[1][INDEX["lowerarm01.L"]], d / np.linalg.norm(d))) < 1e-6
+    assert sorted(i for b in space.blocks.values() for i in b) == list(range(space.size))
+
+
+def test_keyframe_edits_are_validated():
+    from tasks.body.fit import keyframe_rotvecs
+
+    r = keyframe_rotvecs(PoseKeyframe(frame=3, preset="t_pose", joints={"head": (0.1, 0, 0)}))
+    assert r[INDEX["head"], 0] == pytest.approx(0.1)
+    with pytest.raises(InputError, match="frame 3.*unknown joint 'elbow'.*valid joints"):
+        keyframe_rotvecs(PoseKeyframe(frame=3, joints={"elbow": (0, 0, 0)}))
+    with pytest.raises(InputError, match="frame 3.*lowerleg01.L.*outside its limits"):
+        keyframe_rotvecs(PoseKeyframe(frame=3, joints={"lowerleg01.L": (-2.0, 0, 0)}))
+    with pytest.raises(InputError, match="unknown preset 'lotus'.*library"):
+        keyframe_rotvecs(PoseKeyframe(frame=3, preset="lotus"))
+
+
+def test_energy_terms(rig):
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera()
+    space = make_space(rig.heads, floor=True)
+    x_true = space.from_pose(np.zeros(3), np.zeros((J, 3)))
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), space.to_pose(x_true)[1])
+    target = Target(mask, cam, 0, 240)
+    en = PoseEnergy(rig, Poser(rig), space, target, EnergyParams(fit_height=240), x_true)
+    e, e_s, e_t, e_i, sil = en.terms(x_true)
+    assert e_t == 0 and e_i < 0.01 and e_s < 0.08 * mask.sum()
+    moved = x_true.copy()
+    moved[0] += 0.15
+    e2, e_s2, e_t2, _, _ = en.terms(moved)
+    assert e_s2 > e_s + 100 and e_t2 > 0 and e2 > e
+    with pytest.raises(InputError, match="frame 0.*empty"):
+        Target(np.zeros_like(mask), cam, 0, 240)
+    with pytest.raises(InputError, match="expected shape"):
+        Target(mask[:10], cam, 0, 240)
+
+
+@pytest.mark.parametrize("method", ["blocks", "nelder-mead"])
+def test_pose_fit_recovers_a_perturbed_pose(rig, method):
+    """From the previous frame's rest pose, a raised arm, a bent knee and a turn are largely
+    found again, by either optimiser, deterministically."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
+    from tasks.body.rig import Poser
+    from tasks.metrics import mpjpe
+
+    cam = _camera(640, 480)
+    r_prev = np.zeros((J, 3), np.float32)
+    r_true = r_prev.copy()
+    r_true[INDEX["upperarm01.L"]] = (0, -0.35, 0)
+    r_true[INDEX["lowerleg01.R"]] = (0.3, 0, 0)
+    r_true[0] = (0, 0, 0.1)
+    mask = _truth_mask(rig, cam, 1, np.zeros(3), r_true)
+    poser = Poser(rig)
+    lift = -poser.pose(np.zeros(3), r_prev).proxy[:, 2].min()
+    prev = PoseFit(root_translation=np.array([0, 0, lift], np.float32), rotvecs=r_prev, frame=0, energy=0, e_s=0, e_t=0,
+                   e_i=0, iou=1.0, evaluations=0, seconds=0.0)
+    params = PoseFitParams(frame=1, method=method, energy=EnergyParams(fit_height=480))
+    fit = fit_pose(rig, mask, cam, prev, params)
+    true_joints = poser.pose(np.zeros(3), r_true).joints
+    true_joints[:, 2] += -poser.pose(np.zeros(3), r_true).proxy[:, 2].min()
+    before = mpjpe(poser.pose(prev.root_translation, r_prev).joints, true_joints)
+    after = mpjpe(poser.pose(fit.root_translation, fit.rotvecs).joints, true_joints)
+    assert fit.iou > 0.9
+    assert after < 0.7 * before
+    assert fit.evaluations > 50 and fit.e_s > 0
+    again = fit_pose(rig, mask, cam, prev, params)
+    assert np.array_equal(again.rotvecs, fit.rotvecs) and again.energy == fit.energy
+
+
+def test_a_guide_keyframe_pins_its_joint(rig):
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
+
+    cam = _camera()
+    r = np.zeros((J, 3), np.float32)
+    mask = _truth_mask(rig, cam, 2, np.zeros(3), r)
+    prev = PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r, frame=1, energy=0, e_s=0, e_t=0, e_i=0, iou=1.0,
+                   evaluations=0, seconds=0.0)
+    key = PoseKeyframe(frame=2, joints={"lowerarm01.L": (0.0, 0.0, 0.0), "head": (0.3, 0.0, 0.0)})
+    fit = fit_pose(rig, mask, cam, prev, PoseFitParams(frame=2, energy=EnergyParams(fit_height=240), guide_frame=2, block_evals=8, sweeps=1), key)
+    assert np.allclose(fit.rotvecs[INDEX["head"]], (0.3, 0, 0), atol=1e-6)
+    with pytest.raises(InputError, match="guide_frame"):
+        fit_pose(rig, mask, cam, prev, PoseFitParams(frame=2, energy=EnergyParams(fit_height=240)), key)
+
+
+def test_bvh_round_trip_and_gltf(rig):
+    from tasks.body.export import animated_gltf, motion_bvh
+    from tasks.body.rig import Poser
+    from tasks.synth.bvh import forward_kinematics, parse_bvh
+
+    rng = np.random.default_rng(1)
+    rot = rng.normal(0, 0.3, (3, J, 3))
+    trans = rng.normal(0, 0.3, (3, 3))
+    bvh = parse_bvh(motion_bvh(rig, trans, rot, 25.0))
+    assert bvh.frames == 3 and len(bvh.names) == J
+    _, pos = forward_kinematics(bvh)
+    C = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    for i in range(3):
+        joints = Poser(rig).pose(trans[i], rot[i]).joints
+        order = [bvh.names.index(n) for n in __import__("tasks.body.joints", fromlist=["MAJOR_JOINTS"]).MAJOR_JOINTS]
+        assert np.allclose(pos[i, order] / 100.0, joints @ C.T, atol=1e-4)
+    glb = animated_gltf(rig, trans, rot, 25.0)
+    import trimesh
+
+    scene = trimesh.load(trimesh.util.wrap_as_stream(glb), file_type="glb")
+    assert sum(len(g.vertices) for g in scene.geometry.values()) == len(rig.vertices)
+    with pytest.raises(InputError, match="rotvecs"):
+        motion_bvh(rig, trans, rot[:, :5], 25.0)
