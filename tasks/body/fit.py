@@ -123,6 +123,7 @@ class PoseFitParams(TaskParams):
     block_evals: int = Field(default=40, ge=4, description="blocks: energy evaluations per block and pass")
     step_rad: float = Field(default=0.12, gt=0, description="initial simplex step of a rotation parameter [rad]")
     step_m: float = Field(default=0.04, gt=0, description="initial simplex step of a translation [m]")
+    straighten: bool = Field(default=True, description="blocks: also start each limb straightened (elbow, wrist, knee, ankle at rest) and keep the better")
     guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
 
 
@@ -251,8 +252,8 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
         y = _nelder_mead(sub, x[idx], steps[idx], maxfev=params.maxiter * 2, maxiter=params.maxiter)
         x[idx] = y
         return x
-    for _ in range(params.sweeps):
-        for block in space.blocks.values():
+    for sweep in range(params.sweeps):
+        for name, block in space.blocks.items():
             idx = np.asarray([i for i in block if i in free])
             if not len(idx):
                 continue
@@ -261,7 +262,21 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 z = base.copy()
                 z[idx] = y
                 return energy(z)
-            x[idx] = _nelder_mead(sub, x[idx], steps[idx], maxfev=params.block_evals)
+            starts = [x[idx]]
+            if params.straighten and sweep == 0 and name in space.distal:
+                # a limb bent towards or away from the camera looks like a shorter straight one:
+                # also try it straightened, from where its proximal joint points
+                y = x[idx].copy()
+                y[np.isin(idx, space.distal[name])] = 0.0
+                if not np.allclose(y, starts[0]):
+                    starts.append(y)
+            best = None
+            for y0 in starts:
+                y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals)
+                e = sub(y)
+                if best is None or e < best[0]:
+                    best = (e, y)
+            x[idx] = best[1]
     return x
 
 

@@ -51,6 +51,8 @@ class PoseSpace:
     groups: tuple[Group, ...]
     floor: bool
     blocks: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    #: per limb block, the parameters of its distal joints (forearm and hand, shin and foot)
+    distal: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     @property
     def n_trans(self) -> int:
@@ -140,7 +142,9 @@ def make_space(heads: np.ndarray, floor: bool) -> PoseSpace:
     missing = set(range(space.size)) - {i for b in blocks.values() for i in b}
     if missing:
         raise InputError(f"pose space blocks miss parameters {sorted(missing)}")
-    return PoseSpace(space.groups, floor, blocks)
+    distal = {**{f"arm.{s}": span(f"lowerarm01.{s}", f"wrist.{s}") for s in "LR"},
+              **{f"leg.{s}": span(f"lowerleg01.{s}", f"foot.{s}") for s in "LR"}}
+    return PoseSpace(space.groups, floor, blocks, distal)
 
 
 def pose_of(space: PoseSpace, x: np.ndarray, z: float) -> Pose:
