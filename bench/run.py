@@ -343,6 +343,111 @@ def bench_synth(names: list[str], workers: int) -> dict[str, float]:
     return out
 
 
+def bench_fit(frames: int = 20) -> dict[str, float]:
+    """Body fitting on one core, on yoga's camera at 1080p against silhouettes of the true
+    body (so the numbers are the optimiser's, not the segmentation's): fit.initial_pose_s,
+    fit.shape_s (MACRO + MICRO, thesis §4.2), and per frame fit.pose_s_per_frame and the
+    errors over `frames` consecutive frames tracked from frame 40 (arms rising), for our
+    block method and the thesis' joint Nelder-Mead side by side."""
+    from schemas.edits import PoseKeyframe
+    from tasks.body.fit import InitialPoseParams, PoseFit, PoseFitParams, ShapeFitParams, estimate_shape, fit_pose, initial_pose
+    from tasks.body.model import BodyModel
+    from tasks.body.rig import Poser, RigParams, build_rig
+    from tasks.body.silhouette import fit_view, rasterise
+    from tasks.body.space import make_space
+    from tasks.camera import Camera
+    from tasks.metrics import mpjpe, pa_mpjpe
+    from tasks.synth.recipes import plan_sequence, yoga
+
+    import torch
+
+    torch.set_num_threads(1)  # one core: anny's forward pass in the shape fit, OpenCV's fills
+    cv2.setNumThreads(1)
+    body = BodyModel()
+    p = yoga()
+    plan = plan_sequence(p)
+    cam = Camera(K=plan.K, R=plan.R, t=plan.t, width=p.width, height=p.height)
+    rig = build_rig(body, p.shape, RigParams())
+    poser = Poser(rig)
+
+    def truth(f: int):
+        t = np.array([*plan.root_xy[f], 0.0])
+        r = plan.rotvecs[f].astype(np.float64)
+        v = poser.full(t, r).astype(np.float64)
+        t[2] -= v[:, 2].min()
+        v[:, 2] -= v[:, 2].min()
+        uv, _ = fit_view(cam, f, p.height).project(v)
+        return rasterise(uv, rig.faces, p.width, p.height).astype(bool), t, r
+
+    out: dict[str, float] = {}
+    m0, _, _ = truth(0)
+    t0 = time.perf_counter()
+    init = initial_pose(m0, cam, body, PoseKeyframe(frame=0, preset="mountain"), InitialPoseParams(frame=0))
+    out["fit.initial_pose_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
+    shape = estimate_shape(init, m0, cam, body, ShapeFitParams(frame=0))
+    out["fit.shape_s"] = round(time.perf_counter() - t0, 2)
+    fitted = build_rig(body, shape.shape, RigParams())
+    out["fit.shape_stature_error_cm"] = round((fitted.stature - rig.stature) * 100, 2)
+    print(f"  initial pose {out['fit.initial_pose_s']} s, shape {out['fit.shape_s']} s", flush=True)
+    space = make_space(rig.heads, True)
+    for method in ("blocks", "nelder-mead"):
+        _, t, r = truth(40)
+        tp, rp = space.to_pose(space.from_pose(t, r), t[2])
+        prev = PoseFit(root_translation=tp.astype(np.float32), rotvecs=rp.astype(np.float32), frame=40, energy=0, e_s=0,
+                       e_t=0, e_i=0, iou=1.0, evaluations=0, seconds=0.0)
+        secs, mp, pa = [], [], []
+        for f in range(41, 41 + frames):
+            m, t, r = truth(f)
+            t0 = time.perf_counter()
+            prev = fit_pose(rig, m, cam, prev, PoseFitParams(frame=f, method=method))
+            secs.append(time.perf_counter() - t0)
+            pj = poser.pose(prev.root_translation, prev.rotvecs).joints
+            tj = poser.pose(t, r).joints
+            mp.append(mpjpe(pj, tj))
+            pa.append(pa_mpjpe(pj, tj))
+        key = method.replace("-", "_")
+        out[f"fit.{key}.pose_s_per_frame"] = round(float(np.mean(secs)), 3)
+        out[f"fit.{key}.mpjpe_mm"] = round(float(np.mean(mp)), 1)
+        out[f"fit.{key}.pa_mpjpe_mm"] = round(float(np.mean(pa)), 1)
+        print(f"  pose ({method}): {out[f'fit.{key}.pose_s_per_frame']} s/frame, MPJPE {out[f'fit.{key}.mpjpe_mm']} mm, "
+              f"PA-MPJPE {out[f'fit.{key}.pa_mpjpe_mm']} mm over {frames} frames", flush=True)
+    return out
+
+
+def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
+    """The body stage of a whole sequence (segmented first) on 1 local worker, then on 2:
+    body.<name>_1worker_s, _2workers_s, speedup_2workers (the chains from each initial pose
+    run in parallel; one initial pose at the first frame is a single chain)."""
+    from flows import sequences
+    from flows.pipeline import augment
+
+    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
+    key = name.replace("-", "_")
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(store_root or Path(tmp) / "store")
+        with Runner(store, scheduler="processes", workers=2) as r:
+            augment(seq, store, r, out_dir=None, stage="segment")
+        for workers, label in ((1, "1worker"), (2, "2workers")):
+            with Runner(store, scheduler="processes", workers=workers) as r:
+                r.executor()
+                for _ in range(2):
+                    t0 = time.perf_counter()
+                    ctx, _ = augment(seq, store, r, out_dir=None, stage="body")
+                    wall = time.perf_counter() - t0
+                    nodes = [n.id for n in ctx.graph.nodes.values() if n.stage == "body"]
+                    fresh = sum(1 for nid in nodes if nid in set(ctx.result.ran))
+                    for nid in nodes:
+                        store.forget(ctx.result.keys[nid])
+                    if fresh == len(nodes):
+                        break
+                out[f"body.{key}_{label}_s"] = round(wall, 2)
+            print(f"  {name} body on {workers} worker(s): {out[f'body.{key}_{label}_s']} s", flush=True)
+        out[f"body.{key}_speedup_2workers"] = round(out[f"body.{key}_1worker_s"] / out[f"body.{key}_2workers_s"], 3)
+    return out
+
+
 def machine() -> dict[str, object]:
     return {
         "machine.cpus": os.cpu_count() or 0,
@@ -357,9 +462,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
-                         "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train)")
+                         "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train), fit (initial "
+                         "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
                          "reused; default: a temporary one, rendering first)")
@@ -380,6 +486,10 @@ def main() -> None:
         results.update(bench_markers())
     if "markers_train" in only:
         results.update(bench_markers_training("markers_train-small" if a.quick else "markers_train", a.store))
+    if "fit" in only:
+        results.update(bench_fit(5 if a.quick else 20))
+    if "body_sequence" in only:
+        results.update(bench_body_sequence("yoga-small" if a.quick else "yoga", a.store))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

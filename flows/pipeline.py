@@ -56,7 +56,7 @@ def augment(
     out_dir: Path | None,
     stage: str | None = None,
     progress: Any = None,
-    evaluating: bool = False,
+    evaluating: bool | str = False,
 ) -> tuple[Context, dict[str, Any]]:
     """Run the pipeline (up to `stage`) for `seq`; export results to `out_dir`; return a summary."""
     ctx = Context(seq=seq, store=store, runner=runner, mode="run", progress=progress, evaluating=evaluating)
@@ -90,7 +90,7 @@ def augment(
 
 def evaluate(seq: Sequence, store: Store, runner: Runner, *, stage: str | None, progress: Any = None) -> dict[str, float]:
     """Metrics of `stage` (or of every stage, prefixed `stage.`), computing what is missing first."""
-    ctx, summary = augment(seq, store, runner, out_dir=None, stage=stage, progress=progress, evaluating=True)
+    ctx, summary = augment(seq, store, runner, out_dir=None, stage=stage, progress=progress, evaluating=stage or True)
     stages = [s for s in upto(stage) if s.name in summary["stages"]]
     if stage is not None and stage not in summary["stages"]:
         raise ReclotheError(f"stage {stage!r} cannot run for {seq.name!r}: {ctx.blocked.get(stage, 'an earlier stage stopped')}")

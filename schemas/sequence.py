@@ -115,6 +115,7 @@ class BodySpec(_Model):
     sequences, no for footage (whose default camera defines no floor)."""
 
     floor: bool | None = None
+    micro: bool = Field(default=True, description="after the MACRO phenotypes, also fit the MICRO local changes (finer, ~4x slower)")
 
 
 class SequenceSpec(_Model):

@@ -238,3 +238,67 @@ def test_bvh_round_trip_and_gltf(rig):
     assert sum(len(g.vertices) for g in scene.geometry.values()) == len(rig.vertices)
     with pytest.raises(InputError, match="rotvecs"):
         motion_bvh(rig, trans, rot[:, :5], 25.0)
+
+
+# -- the body stage in the flow ---------------------------------------------------------
+def _seq(tmp_path, edits: str):
+    from flows import sequences
+
+    d = tmp_path / "sequences"
+    d.mkdir(exist_ok=True)
+    (d / "b.yaml").write_text(
+        "name: b\nsource: {kind: synthetic, recipe: yoga, params: {frames: 6, fps: 1.0, width: 256, height: 144, spp: 1, "
+        "truth_keyframes: 6}}\nbody: {micro: false}\n")
+    (d / "b.edits.yaml").write_text(edits)
+    return sequences.load("b", d)
+
+
+def _run(seq, store, stage="body"):
+    from flows.pipeline import augment, evaluate
+    from flows.run import Runner
+
+    with Runner(store, scheduler="sync") as r:
+        ctx, summary = augment(seq, store, r, out_dir=None, stage=stage)
+        return ctx, summary, evaluate(seq, store, r, stage=stage)
+
+
+@pytest.mark.body
+def test_body_stage_chains_edits_and_eval(tmp_path, store):
+    from flows.status import plan
+
+    anchors = "pose_keyframes:\n  - {frame: 0, preset: mountain}\n  - {frame: 4, preset: arms_up}\n"
+    ctx, _, m = _run(_seq(tmp_path, anchors), store)
+    o = ctx.outputs["body"]
+    assert sorted(o["fits"]) == list(range(6)) and o["anchors"] == [0, 4]
+    # chains run from each initial pose: 0 -> 1, 2; 4 -> 3 and 4 -> 5
+    nodes = ctx.graph.nodes
+    assert nodes["body/pose/000003"].inputs["prev"].node == "body/pose/000004"
+    assert nodes["body/pose/000001"].inputs["prev"].node == "body/pose/000000"
+    assert m["frames"] == 6 and m["initial_pose_edits"] == 2 and m["pose_edits"] == 0
+    assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
+    assert 0 < m["mpjpe_mm"] < 400 and m["pa_mpjpe_mm"] <= m["mpjpe_mm"] + 1e-6
+    assert set(m["joint_angle_deg"]) >= {"root", "lowerleg01.L"}
+    # a per-joint edit at frame 1 touches only the chain 0 -> 1, 2 (`status` says so before running)
+    edited = anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}}\n"
+    _, statuses = plan(_seq(tmp_path, edited), store)
+    stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
+    assert {"body/pose/000001", "body/pose/000002"} <= stale
+    assert not stale & {"body/pose/000003", "body/pose/000004", "body/pose/000005", "body/shape", "body/rig"}
+    ctx2, _, m2 = _run(_seq(tmp_path, edited), store)
+    assert np.allclose(ctx2.read(ctx2.outputs["body"]["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
+    assert m2["pose_edits"] == 1
+
+
+@pytest.mark.body
+def test_body_stage_bad_edits_name_the_edit(tmp_path, store):
+    with pytest.raises(InputError, match="pose keyframe at frame 9: not a frame of 'b'"):
+        _run(_seq(tmp_path, "pose_keyframes: [{frame: 9, preset: mountain}]\n"), store)
+    with pytest.raises(InputError, match="frame 2: unknown joint 'knee'"):
+        _run(_seq(tmp_path, "pose_keyframes: [{frame: 0, preset: mountain}, {frame: 2, joints: {knee: [0, 0, 0]}}]\n"), store)
+    ctx, _, _ = None, None, None
+    from flows.pipeline import augment
+    from flows.run import Runner
+
+    with Runner(store, scheduler="sync") as r:
+        ctx, _ = augment(_seq(tmp_path, "pose_keyframes: [{frame: 2, joints: {head: [0, 0, 0]}}]\n"), store, r, out_dir=None, stage="body")
+    assert "no initial pose" in ctx.blocked["body"] and "reclothe edit pose" in ctx.blocked["body"]

@@ -31,11 +31,16 @@ class Context:
     outputs: dict[str, Any] = field(default_factory=dict)
     blocked: dict[str, str] = field(default_factory=dict)
     progress: Any = None
-    #: True under `reclothe eval`: stages may add nodes only evaluation needs (baselines)
-    evaluating: bool = False
+    #: under `reclothe eval`: True (every stage) or the name of the stage evaluated; stages
+    #: add the nodes only their own evaluation needs (baselines) when it names them
+    evaluating: bool | str = False
     #: prepended to every node id this context adds: another sequence's stages built into
     #: the same graph (keys do not depend on ids, so its cached results are found)
     prefix: str = ""
+
+    def evaluates(self, stage: str) -> bool:
+        """Whether `reclothe eval` scores `stage` in this run."""
+        return self.evaluating is True or self.evaluating == stage
 
     def add(self, node: Node) -> Node:
         if self.prefix:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from flows.graph import Node, Out, chain_order
+from flows.graph import Node, Out
 from flows.media import write_png
 from flows.stages import Context
 from flows.stages.synth import BODY
@@ -51,6 +51,26 @@ def floor_of(ctx: Context) -> bool:
     return ctx.outputs.get("synth") is not None  # a synthetic world has its floor at z = 0
 
 
+def pose_chains(frames: list[int], anchors: list[int]) -> list[list[int]]:
+    """Chains of frames from every initial pose, forward and backward, each reaching halfway
+    to the next initial pose (the thesis tracks backwards before its initial frame), so two
+    initial poses give up to four chains to run in parallel.
+
+    >>> pose_chains([0, 1, 2, 3, 4, 5, 6], [1, 5])
+    [[1, 0], [1, 2, 3], [5, 4], [5, 6]]
+    """
+    frames = sorted(frames)
+    keys = sorted(set(anchors) & set(frames))
+    chains = []
+    for i, k in enumerate(keys):
+        lo = (keys[i - 1] + k) // 2 + 1 if i else frames[0]
+        hi = (k + keys[i + 1]) // 2 if i + 1 < len(keys) else frames[-1]
+        back = [f for f in reversed(frames) if lo <= f < k]
+        ahead = [f for f in frames if k < f <= hi]
+        chains += [c for c in ([k, *back], [k, *ahead]) if len(c) > 1]
+    return chains
+
+
 def build(ctx: Context) -> bool:
     seg = ctx.outputs.get("segment")
     if seg is None:
@@ -81,7 +101,8 @@ def build(ctx: Context) -> bool:
                             params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
         inits[a.frame] = Out(node.id)
     shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera},
-                         params=ShapeFitParams(frame=ref.frame, energy=energy), resources={"body": BODY}))
+                         params=ShapeFitParams(frame=ref.frame, energy=energy, **({} if seq.spec.body.micro else {"micro_evals": 0})),
+                         resources={"body": BODY}))
     rig = ctx.add(Node("body/rig", make_rig, STAGE, inputs={"fit": Out(shape.id)}, params=RigParams(), resources={"body": BODY}))
     ref_node = ctx.add(Node(f"body/pose/{ref.frame:06d}", reference_pose, STAGE, inputs={"fit": Out(shape.id)},
                              params=ReferencePoseParams(frame=ref.frame), frame=ref.frame))
@@ -91,7 +112,7 @@ def build(ctx: Context) -> bool:
                             inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame]},
                             edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, guide_frame=a.frame), frame=a.frame))
         fits[a.frame] = Out(node.id)
-    for chain in chain_order(indices, [a.frame for a in anchors]):
+    for chain in pose_chains(indices, [a.frame for a in anchors]):
         forward = len(chain) < 2 or chain[1] > chain[0]
         prev = fits[chain[0]]
         for f in chain[1:]:

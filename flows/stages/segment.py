@@ -110,7 +110,7 @@ def build(ctx: Context) -> bool:
                                         params=ReadMaskParams(width=w, height=h, frame=i), frame=i))
                     truth[i] = Out(node.id)
     baseline: dict[int, Out] = {}
-    if ctx.evaluating and truth:  # the standard tool on the same frames, from the same keyframes
+    if ctx.evaluates(STAGE) and truth:  # the standard tool on the same frames, from the same keyframes
         for chain in chain_order(indices, order):
             prev = keys[chain[0]]
             for f in chain[1:]:

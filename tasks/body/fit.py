@@ -158,7 +158,7 @@ class Target:
         m = np.asarray(mask)
         if m.shape != (camera.height, camera.width):
             raise InputError(f"mask of frame {frame}: expected shape ({camera.height}, {camera.width}), got {m.shape}")
-        self.view: FitView = fit_view(camera, frame, fit_height)
+        self.view: FitView = fit_view(camera, frame, min(fit_height, camera.height))
         self.mask = downscale_mask(m, self.view)
         ext = vertical_extent(self.mask)
         if ext is None:
