@@ -55,6 +55,9 @@ def test_rig_matches_anny_forward(body, rig):
         assert err.mean() < 3e-4 and err.max() < 6e-3
         assert np.abs(poser.pose(t, r).joints - ref.joints[0]).max() < 1e-5
     assert np.allclose(rig.weights.sum(1), 1, atol=1e-5)
+    from tasks.body.fit import shaped_vertices
+
+    assert np.abs(shaped_vertices(body, SHAPE, Pose(t, r)) - ref.vertices[0]).max() < 1e-5
     assert 1.4 < rig.stature < 2.1
 
 
@@ -166,6 +169,24 @@ def test_energy_terms(rig):
         Target(np.zeros_like(mask), cam, 0, 240)
     with pytest.raises(InputError, match="expected shape"):
         Target(mask[:10], cam, 0, 240)
+
+
+def test_shape_estimation_recovers_stature(body):
+    """A tall heavy body's silhouette from the average body in the right pose: the MACRO
+    stage finds its stature (E_h) and lowers E_shape."""
+    from tasks.body.fit import PoseFit, ShapeFitParams, EnergyParams, estimate_shape
+    from tasks.body.rig import RigParams, build_rig
+
+    truth = build_rig(body, Shape(macro={"height": 0.8, "weight": 0.7}), RigParams())
+    cam = _camera(480, 360)
+    r = np.zeros((J, 3), np.float32)
+    mask = _truth_mask(truth, cam, 0, np.zeros(3), r)
+    init = PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r, frame=0, energy=0, e_s=0, e_t=0, e_i=0, iou=0,
+                   evaluations=0, seconds=0.0)
+    fit = estimate_shape(init, mask, cam, body, ShapeFitParams(frame=0, energy=EnergyParams(fit_height=360), macro_evals=120, micro_evals=0))
+    got = build_rig(body, fit.shape, RigParams())
+    assert abs(got.stature - truth.stature) < 0.04
+    assert fit.energy_macro < 0.5 * fit.energy_initial and fit.iou > 0.9
 
 
 @pytest.mark.parametrize("method", ["blocks", "nelder-mead"])
@@ -302,3 +323,30 @@ def test_body_stage_bad_edits_name_the_edit(tmp_path, store):
     with Runner(store, scheduler="sync") as r:
         ctx, _ = augment(_seq(tmp_path, "pose_keyframes: [{frame: 2, joints: {head: [0, 0, 0]}}]\n"), store, r, out_dir=None, stage="body")
     assert "no initial pose" in ctx.blocked["body"] and "reclothe edit pose" in ctx.blocked["body"]
+
+
+def test_edit_pose_cli_writes_and_merges_keyframes(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from schemas.edits import Edits
+    from schemas.yamlio import load_yaml
+
+    _seq(tmp_path, "pose_keyframes: [{frame: 0, preset: mountain}]\n")
+    monkeypatch.chdir(tmp_path)
+    cli = CliRunner()
+    res = cli.invoke(app, ["edit", "pose", "b", "--frame", "3", "--joint", "head", "--rot", "0.1,0,0"])
+    assert res.exit_code == 0, res.output
+    res = cli.invoke(app, ["edit", "pose", "b", "--frame", "3", "--joint", "neck01", "--rot", "0,0,0.2"])
+    assert res.exit_code == 0, res.output
+    e = load_yaml(tmp_path / "sequences" / "b.edits.yaml", Edits)
+    assert [k.frame for k in e.pose_keyframes] == [0, 3] and e.pose_keyframes[0].preset == "mountain"
+    assert e.pose_keyframes[1].joints == {"head": (0.1, 0.0, 0.0), "neck01": (0.0, 0.0, 0.2)}
+    before = (tmp_path / "sequences" / "b.edits.yaml").read_text()
+    for args, msg in ((["--joint", "elbow", "--rot", "0,0,0"], "unknown joint 'elbow'"),
+                      (["--joint", "lowerleg01.L", "--rot", "-2,0,0"], "outside its limits"),
+                      (["--joint", "head"], "one --rot per --joint"),
+                      (["--preset", "lotus"], "unknown preset")):
+        res = cli.invoke(app, ["edit", "pose", "b", "--frame", "4", *args])
+        assert res.exit_code == 2 and msg in res.output, res.output
+    assert (tmp_path / "sequences" / "b.edits.yaml").read_text() == before  # a refused edit changes nothing

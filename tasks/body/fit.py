@@ -430,6 +430,25 @@ def _result(en: PoseEnergy, x: np.ndarray, frame: int, evals: int, seconds: floa
 
 # --------------------------------------------------------------------------------------
 # shape
+def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose) -> np.ndarray:
+    """(V, 3) float64: anny's vertices for `shape` in `pose` - BodyModel.forward without the
+    normals, a third of its time, which the shape fit's hundreds of evaluations skip."""
+    import roma
+    import torch
+
+    dt = body._dtype
+    deltas = torch.eye(4, dtype=dt).repeat(1, len(body.bone_labels), 1, 1)
+    deltas[:, body._major_bones, :3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(pose.rotvecs[None], dtype=dt))
+    deltas[:, 0, :3, 3] = torch.as_tensor(pose.root_translation, dtype=dt)
+    pheno = {k: torch.full((1,), float(v), dtype=dt) for k, v in zip(PHENOTYPES, shape.macro_vector())}
+    micro = torch.zeros((1, len(body.model.local_change_labels)), dtype=dt)
+    if body._micro_cols:
+        micro[0, body._micro_cols] = torch.as_tensor([shape.micro.get(k, 0.0) for k in body.config.micro], dtype=dt)
+    with torch.no_grad():
+        out = body.model(pose_parameters=deltas, phenotype_kwargs=pheno, local_changes_kwargs=micro)
+    return out["vertices"][0].to(torch.float64).cpu().numpy()
+
+
 class ShapeEnergy:
     """E_shape = E_s + α E_h (Eq. 4.1) of shape parameters at a fixed pose."""
 
@@ -450,7 +469,7 @@ class ShapeEnergy:
         self.evals += 1
         lo, hi = (0.0, 1.0) if self.kind == "macro" else LOCAL_CHANGE_RANGE
         out = float(np.sum(np.maximum(y - hi, 0) + np.maximum(lo - y, 0)))
-        v = self.body.forward(self.shape(y), [self.pose]).vertices[0].astype(np.float64)
+        v = shaped_vertices(self.body, self.shape(y), self.pose)
         if self.floor:
             v[:, 2] -= v[:, 2].min()
         sil = self.target.silhouette(v[self.rig.proxy_index], self.rig.proxy_faces)
