@@ -360,11 +360,15 @@ def status(
             return
         ctx, statuses = plan(sequence, st, stage)
         rows = summarise(statuses)
+        from flows.registry import flags
+
+        warnings = flags(ctx)
         if as_json:
             out_console.print_json(json.dumps({
                 "sequence": sequence.name,
                 "tasks": [{"stage": s, "task": t, "cached": c, "stale": sl, "missing": m} for s, t, c, sl, m in rows],
                 "blocked": ctx.blocked,
+                "flags": warnings,
             }))
             return
         table = Table(title=f"{sequence.name} — store {st.url}")
@@ -375,6 +379,8 @@ def status(
         out_console.print(table)
         for s, why in ctx.blocked.items():
             out_console.print(f"[dim]{s}: more nodes follow once the listed ones run ({why})[/]")
+        for w in warnings:
+            out_console.print(f"[yellow]{w}[/]", highlight=False)
         stale = [x.id for x in statuses if x.state == "stale"][:1]
         if stale:
             out_console.print(f"[dim]why stale: reclothe status {sequence.name} --explain {stale[0]}[/]")

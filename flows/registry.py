@@ -17,6 +17,8 @@ class Stage:
     export: Callable[[Context, Path], list[Path]] | None = None
     #: None from `metrics` means the stage does not apply to this sequence
     metrics: Callable[[Context], dict[str, float] | None] | None = None
+    #: warnings about cached results that `reclothe status` shows (e.g. diverged fits)
+    flags: Callable[[Context], list[str]] | None = None
 
 
 def _built_by_ingest(ctx: Context) -> bool:
@@ -33,8 +35,13 @@ STAGES: tuple[Stage, ...] = (
     Stage("markers", "marker-suit sequences only: detection, Feature Context + HOG descriptors, RVM pose regression, silhouette baseline",
           markers.build, markers.export, markers.metrics),
     Stage("body", "shape and pose from silhouettes: initial pose edit, Nelder-Mead shape (MACRO, MICRO), pose chains; BVH, glTF",
-          body.build, body.export, body.metrics),
+          body.build, body.export, body.metrics, body.flags),
 )
+
+
+def flags(ctx: Context) -> list[str]:
+    """Every built stage's warnings about its cached results."""
+    return [w for s in STAGES if s.flags is not None and s.name in ctx.outputs for w in s.flags(ctx)]
 
 
 def stage_names() -> list[str]:

@@ -284,7 +284,7 @@ def _run(seq, store, stage="body"):
 
 
 @pytest.mark.body
-def test_body_stage_chains_edits_and_eval(tmp_path, store):
+def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     from flows.status import plan
 
     anchors = "pose_keyframes:\n  - {frame: 0, preset: mountain}\n  - {frame: 4, preset: arms_up}\n"
@@ -308,6 +308,15 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store):
     ctx2, _, m2 = _run(_seq(tmp_path, edited), store)
     assert np.allclose(ctx2.read(ctx2.outputs["body"]["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
     assert m2["pose_edits"] == 1
+    # `status` flags diverged fits (here: all, with the threshold raised above any IoU)
+    import flows.stages.body as stage
+    from flows.registry import flags
+
+    ctx3, _ = plan(_seq(tmp_path, edited), store)
+    assert flags(ctx3) == [] or "IoU below" in flags(ctx3)[0]
+    monkeypatch.setattr(stage, "DIVERGED_IOU", 1.01)
+    warned = flags(ctx3)
+    assert len(warned) == 1 and "6 frame(s)" in warned[0] and "reclothe edit pose b" in warned[0]
 
 
 @pytest.mark.body

@@ -140,6 +140,23 @@ def build(ctx: Context) -> bool:
     return True
 
 
+def flags(ctx: Context) -> list[str]:
+    """Frames whose cached fit overlaps the actor's silhouette less than DIVERGED_IOU (at the
+    fitting resolution): candidates for a pose edit."""
+    o = ctx.outputs[STAGE]
+    bad = []
+    for f, ref in sorted(o["fits"].items()):
+        if ref.node in ctx.result.digests:
+            fit = ctx.read(ref, PoseFit)
+            if fit.iou < DIVERGED_IOU:
+                bad.append((f, fit.iou))
+    if not bad:
+        return []
+    shown = ", ".join(f"{f} ({v:.2f})" for f, v in bad[:12]) + (" ..." if len(bad) > 12 else "")
+    return [f"body: {len(bad)} frame(s) fit the silhouette with IoU below {DIVERGED_IOU}: {shown}; "
+            f"correct one with `reclothe edit pose {ctx.seq.name} --frame N --joint NAME --rot x,y,z`"]
+
+
 def _fit_stats(ctx: Context) -> tuple[list[int], dict[int, PoseFit]]:
     o = ctx.outputs[STAGE]
     frames = sorted(o["fits"])
@@ -193,6 +210,7 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "iou_seg_mean": round(float(np.mean(iou_seg)), 5),
         "iou_seg_min": round(float(np.min(iou_seg)), 5),
         "diverged_frames": [f for f, v in zip(frames, iou_seg) if v < DIVERGED_IOU],
+        "diverged_iou": DIVERGED_IOU,
         "pose_s_per_frame": round(float(np.mean(secs)), 3) if secs else 0.0,
         "pose_evals_per_frame": round(float(np.mean([fits[f].evaluations for f in frames if fits[f].evaluations] or [0])), 1),
         "shape_s": shape.seconds,
