@@ -164,8 +164,9 @@ def _fit_stats(ctx: Context) -> tuple[list[int], dict[int, PoseFit]]:
 
 
 def export(ctx: Context, out_dir: Path) -> list[Path]:
-    """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json and a
-    contact sheet of the fitted silhouette over sampled frames."""
+    """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json and
+    fit_sheet.png, sampled frames with the fitted body tinted green and the actor's mask
+    outlined red."""
     from tasks.body.export import camera_json, contact_sheet_overlay, motion_bvh, animated_gltf
 
     o = ctx.outputs[STAGE]
@@ -188,7 +189,8 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
 
     shown = sample_frames(frames)
     sheet = contact_sheet_overlay([ctx.read(ctx.outputs["ingest"]["frames"][f], np.ndarray) for f in shown],
-                                  [ctx.read(o["silhouettes"][f], np.ndarray) for f in shown], shown)
+                                  [ctx.read(o["silhouettes"][f], np.ndarray) for f in shown], shown,
+                                  [ctx.read(ctx.outputs["segment"]["masks"][f], np.ndarray) for f in shown])
     write_png(d / "fit_sheet.png", sheet)
     return [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json", d / "fit_sheet.png"]
 

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 from pydantic import Field
 from scipy.optimize import minimize
@@ -108,6 +109,9 @@ class EnergyParams(TaskParams):
     gamma: float = Field(default=500.0, ge=0, description="γ of Eq. 4.6 [px per metre of penetration]")
     trans_weight: float = Field(default=2.0, gt=0, description="root translation in E_t: rad per metre")
     limit_weight: float = Field(default=1e4, ge=0, description="penalty [px per rad] for leaving a joint's limits")
+    extent_weight: float = Field(default=30.0, ge=0, description=(
+        "beyond the thesis: weight [px per px] of E_box, the thesis' E_h (Eq. 4.3) extended to all four sides "
+        "of the silhouette's bounding box; a hand or foot the model does not reach costs more than its few pixels"))
 
 
 class PoseFitParams(TaskParams):
@@ -164,6 +168,7 @@ class Target:
         if ext is None:
             raise InputError(f"frame {frame}: the actor's mask is empty; a body cannot be fitted to it")
         self.extent = ext
+        self.box = np.asarray(cv2.boundingRect(self.mask), np.float64)  # x, y, w, h
         self.buf = np.zeros_like(self.mask)
 
     def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -216,6 +221,10 @@ class PoseEnergy:
         e_i = float(self.poser.penetration(posed).sum()) if self.p.gamma > 0 else 0.0
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
+        if self.p.extent_weight > 0:
+            x0, y0, w, h = cv2.boundingRect(sil)
+            bx, by, bw, bh = self.target.box
+            e += self.p.extent_weight * (abs(x0 - bx) + abs(y0 - by) + abs(x0 + w - bx - bw) + abs(y0 + h - by - bh))
         return e, e_s, e_t, e_i, sil
 
     def __call__(self, x: np.ndarray) -> float:
