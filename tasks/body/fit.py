@@ -127,6 +127,7 @@ class PoseFitParams(TaskParams):
     block_evals: int = Field(default=40, ge=4, description="blocks: energy evaluations per block and pass")
     step_rad: float = Field(default=0.12, gt=0, description="initial simplex step of a rotation parameter [rad]")
     step_m: float = Field(default=0.04, gt=0, description="initial simplex step of a translation [m]")
+    probe_rad: float = Field(default=0.25, ge=0, description="blocks: a compass-search pass of this step [rad] before each block's first simplex (0: none)")
     straighten: bool = Field(default=True, description="blocks: also start each limb straightened (elbow, wrist, knee, ankle at rest) and keep the better")
     guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
 
@@ -245,6 +246,29 @@ def _steps(space: PoseSpace, params: PoseFitParams) -> np.ndarray:
     return s
 
 
+def _probe(fun, y0: np.ndarray, step: float, n_trans: int, idx: np.ndarray, rounds: int = 2) -> np.ndarray:
+    """Compass search: every parameter moved by -step and +step (rotations [rad]; translations
+    by a quarter of it [m]), the best single move kept if it lowers `fun`, `rounds` times.
+    Gets a block out of the minimum where its distal joints compensate for a proximal one
+    that moved."""
+    y = np.asarray(y0, np.float64).copy()
+    e = fun(y)
+    for _ in range(rounds):
+        best = None
+        for k, i in enumerate(idx):
+            d = step / 4 if i < n_trans else step
+            for s in (-d, d):
+                z = y.copy()
+                z[k] += s
+                ez = fun(z)
+                if ez < e and (best is None or ez < best[0]):
+                    best = (ez, z)
+        if best is None:
+            break
+        e, y = best
+    return y
+
+
 def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, free: set[int] | None = None) -> np.ndarray:
     """Minimise `energy` from x0 with the method of `params`, over the parameters in `free`
     (all but the pinned ones by default)."""
@@ -279,6 +303,8 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 y[np.isin(idx, space.distal[name])] = 0.0
                 if not np.allclose(y, starts[0]):
                     starts.append(y)
+            if params.probe_rad > 0 and sweep == 0:
+                starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx) for y0 in starts]
             best = None
             for y0 in starts:
                 y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals)

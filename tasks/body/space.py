@@ -134,9 +134,11 @@ def make_space(heads: np.ndarray, floor: bool) -> PoseSpace:
 
     # limbs first: fitted first, the root would tilt the whole body to cover a moved limb
     blocks = {
-        **{f"arm.{s}": span(f"clavicle.{s}", f"upperarm01.{s}", f"lowerarm01.{s}", f"wrist.{s}") for s in "LR"},
+        **{f"arm.{s}": span(f"upperarm01.{s}", f"lowerarm01.{s}", f"wrist.{s}") for s in "LR"},
         **{f"leg.{s}": span(f"upperleg01.{s}", f"lowerleg01.{s}", f"foot.{s}") for s in "LR"},
-        "torso": span("lumbar", "thoracic", "neck", "head"),
+        # the clavicles with the torso, after the arms: in an arm's block a shrug stood in for
+        # raising the arm (similar silhouettes, the shoulder joint 5-10 cm off)
+        "torso": span("lumbar", "thoracic", "neck", "head", "clavicle.L", "clavicle.R"),
         "root": tuple(range(space.n_trans)) + span("root"),
     }
     missing = set(range(space.size)) - {i for b in blocks.values() for i in b}
