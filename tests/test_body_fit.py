@@ -359,3 +359,58 @@ def test_edit_pose_cli_writes_and_merges_keyframes(tmp_path, monkeypatch):
         res = cli.invoke(app, ["edit", "pose", "b", "--frame", "4", *args])
         assert res.exit_code == 2 and msg in res.output, res.output
     assert (tmp_path / "sequences" / "b.edits.yaml").read_text() == before  # a refused edit changes nothing
+
+
+def _glb_arrays(glb: bytes):
+    import json as _json
+    import struct
+
+    n_json = struct.unpack("<I", glb[12:16])[0]
+    doc = _json.loads(glb[20:20 + n_json])
+    binary = glb[20 + n_json + 8:]
+    types = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+    dt = {5126: np.float32, 5123: np.uint16, 5125: np.uint32}
+
+    def acc(i: int) -> np.ndarray:
+        a = doc["accessors"][i]
+        v = doc["bufferViews"][a["bufferView"]]
+        raw = np.frombuffer(binary, dt[a["componentType"]], a["count"] * types[a["type"]], v["byteOffset"])
+        return raw.reshape(a["count"], types[a["type"]]) if types[a["type"]] > 1 else raw
+
+    return doc, acc
+
+
+def test_gltf_animation_reproduces_the_fitted_body(rig):
+    """Skinning the exported glTF by hand at a keyframe gives the rig's own vertices."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.export import animated_gltf
+    from tasks.body.joints import PARENTS
+    from tasks.body.rig import Poser
+
+    rng = np.random.default_rng(5)
+    rot = rng.normal(0, 0.3, (2, J, 3))
+    trans = rng.normal(0, 0.2, (2, 3))
+    doc, acc = _glb_arrays(animated_gltf(rig, trans, rot, 25.0))
+    prim = doc["meshes"][0]["primitives"][0]["attributes"]
+    V, jw, ww = acc(prim["POSITION"]), acc(prim["JOINTS_0"]), acc(prim["WEIGHTS_0"])
+    ibm = acc(doc["skins"][0]["inverseBindMatrices"]).reshape(J, 4, 4).transpose(0, 2, 1)
+    samplers = doc["animations"][0]["samplers"]
+    frame = 1
+    local = []
+    for j, node in enumerate(doc["nodes"][:J]):
+        q = acc(samplers[j]["output"])[frame]
+        M = np.eye(4)
+        M[:3, :3] = Rotation.from_quat(q).as_matrix()
+        M[:3, 3] = acc(samplers[J]["output"])[frame] if j == 0 else node["translation"]
+        local.append(M)
+    world = []
+    for j in range(J):
+        world.append(local[j] if PARENTS[j] < 0 else world[PARENTS[j]] @ local[j])
+    jm = np.stack([world[j] @ ibm[j] for j in range(J)])
+    Vh = np.c_[V, np.ones(len(V))]
+    got = np.einsum("vk,vkab,vb->va", ww, jm[jw.astype(int)], Vh)[:, :3]
+    C = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    want = Poser(rig).full(trans[frame], rot[frame]) @ C.T
+    err = np.linalg.norm(got - want, axis=1)
+    assert np.median(err) < 1e-3 and err.max() < 0.03  # four weights per vertex instead of nine
