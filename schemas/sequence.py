@@ -116,6 +116,10 @@ class BodySpec(_Model):
 
     floor: bool | None = None
     micro: bool = Field(default=True, description="after the MACRO phenotypes, also fit the MICRO local changes (finer, ~4x slower)")
+    method: Literal["blocks", "nelder-mead"] = Field(
+        default="blocks", description="pose optimiser: Nelder-Mead per block of the kinematic tree, or the thesis' one simplex over all DOF")
+    truth_init: bool = Field(
+        default=False, description="synthetic sequences: start from the true pose at the initial-pose frames (an upper bound, for evaluation)")
 
 
 class SequenceSpec(_Model):

@@ -298,7 +298,8 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     assert m["frames"] == 6 and m["initial_pose_edits"] == 2 and m["pose_edits"] == 0
     assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
     assert 0 < m["mpjpe_mm"] < 400 and m["pa_mpjpe_mm"] <= m["mpjpe_mm"] + 1e-6
-    assert set(m["joint_angle_deg"]) >= {"root", "lowerleg01.L"}
+    assert {"joint_angle_deg.root", "joint_angle_deg.lowerleg01.L", "shape.height"} <= set(m)
+    assert all(isinstance(v, (int, float)) for v in m.values())  # `eval --json` is one flat object of numbers
     # a per-joint edit at frame 1 touches only the chain 0 -> 1, 2 (`status` says so before running)
     edited = anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}}\n"
     _, statuses = plan(_seq(tmp_path, edited), store)
@@ -414,3 +415,20 @@ def test_gltf_animation_reproduces_the_fitted_body(rig):
     want = Poser(rig).full(trans[frame], rot[frame]) @ C.T
     err = np.linalg.norm(got - want, axis=1)
     assert np.median(err) < 1e-3 and err.max() < 0.03  # four weights per vertex instead of nine
+
+
+def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_path, store):
+    from flows import sequences
+    from flows.status import plan
+    from tasks.body.fit import truth_initial_pose
+
+    d = tmp_path / "sequences"
+    d.mkdir()
+    (d / "u.yaml").write_text("name: u\nsource: {kind: synthetic, recipe: yoga, params: {frames: 3, width: 64, height: 36, "
+                              "truth_keyframes: 3}}\nbody: {truth_init: true, method: nelder-mead}\n")
+    (d / "u.edits.yaml").write_text("pose_keyframes: [{frame: 0, preset: mountain}]\n")
+    ctx, _ = plan(sequences.load("u", d), store)
+    nodes = ctx.graph.nodes
+    assert nodes["body/initial/000000"].task is truth_initial_pose
+    assert nodes["body/initial/000000"].inputs["pose"].node == "synth/body/000000"
+    assert nodes["body/pose/000001"].params.method == "nelder-mead"

@@ -33,7 +33,9 @@ from tasks.body.fit import (
     make_rig,
     posed_body,
     ReferencePoseParams,
+    TruthPoseParams,
     reference_pose,
+    truth_initial_pose,
 )
 from tasks.body.rig import Rig, RigParams
 from tasks.camera import Camera
@@ -92,13 +94,22 @@ def build(ctx: Context) -> bool:
         return False
     guides = {e.frame: e for e in edits if e.preset is None}
     energy = EnergyParams(floor=floor_of(ctx))
+    method = seq.spec.body.method
     ref = anchors[0]
     starts: dict[int, Out] = {}
     inits: dict[int, Out] = {}
+    synth = ctx.outputs.get("synth")
+    truth_init = seq.spec.body.truth_init
+    if truth_init and synth is None:
+        raise InputError(f"sequence {seq.name!r}: body.truth_init needs a synthetic sequence (one with a true pose)")
     for a in anchors:
-        node = ctx.add(Node(f"body/initial/{a.frame:06d}", initial_pose, STAGE,
-                            inputs={"mask": masks[a.frame], "camera": camera}, edits={"edit": a},
-                            params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
+        if truth_init:  # the upper bound: the true pose where the user gave a preset
+            node = ctx.add(Node(f"body/initial/{a.frame:06d}", truth_initial_pose, STAGE, inputs={"pose": synth["bodies"][a.frame]},
+                                params=TruthPoseParams(frame=a.frame), frame=a.frame))
+        else:
+            node = ctx.add(Node(f"body/initial/{a.frame:06d}", initial_pose, STAGE,
+                                inputs={"mask": masks[a.frame], "camera": camera}, edits={"edit": a},
+                                params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
         inits[a.frame] = Out(node.id)
     shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera},
                          params=ShapeFitParams(frame=ref.frame, energy=energy, **({} if seq.spec.body.micro else {"micro_evals": 0})),
@@ -110,7 +121,7 @@ def build(ctx: Context) -> bool:
     for a in anchors[1:]:  # a later initial pose: its preset pinned, its root refined on the fitted body
         node = ctx.add(Node(f"body/pose/{a.frame:06d}", fit_pose, STAGE,
                             inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame]},
-                            edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, guide_frame=a.frame), frame=a.frame))
+                            edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, method=method, guide_frame=a.frame), frame=a.frame))
         fits[a.frame] = Out(node.id)
     for chain in pose_chains(indices, [a.frame for a in anchors]):
         forward = len(chain) < 2 or chain[1] > chain[0]
@@ -123,7 +134,7 @@ def build(ctx: Context) -> bool:
                 f"body/pose/{f:06d}", fit_pose, STAGE,
                 inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": prev},
                 edits={"guide": guides[g]} if g is not None else {},
-                params=PoseFitParams(frame=f, energy=energy, guide_frame=g), frame=f,
+                params=PoseFitParams(frame=f, energy=energy, method=method, guide_frame=g), frame=f,
             ))
             fits[f] = prev = Out(node.id)
     bodies: dict[int, Out] = {}
@@ -211,14 +222,17 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "frames": len(frames),
         "iou_seg_mean": round(float(np.mean(iou_seg)), 5),
         "iou_seg_min": round(float(np.min(iou_seg)), 5),
-        "diverged_frames": [f for f, v in zip(frames, iou_seg) if v < DIVERGED_IOU],
+        "diverged_frames": sum(1 for v in iou_seg if v < DIVERGED_IOU),  # which: `reclothe status`, out/SEQ/body/fits.json
         "diverged_iou": DIVERGED_IOU,
         "pose_s_per_frame": round(float(np.mean(secs)), 3) if secs else 0.0,
         "pose_evals_per_frame": round(float(np.mean([fits[f].evaluations for f in frames if fits[f].evaluations] or [0])), 1),
         "shape_s": shape.seconds,
         "initial_pose_edits": len(o["anchors"]),
+        "initial_pose_from_truth": ctx.seq.spec.body.truth_init,
+        "thesis_optimiser": ctx.seq.spec.body.method == "nelder-mead",
         "pose_edits": len(o["guides"]),
-        "shape": shape.shape.model_dump(mode="json"),
+        **{f"shape.{k}": v for k, v in shape.shape.macro.items()},
+        "shape.micro_changes": len([v for v in shape.shape.micro.values() if v]),
     }
     synth = ctx.outputs.get("synth")
     if synth is None:
@@ -244,7 +258,7 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "pa_mpjpe_mm": round(float(np.mean(pa)), 2),
         "mpjpe_mm_max": round(float(np.max(mp)), 2),
         "joint_angle_deg_mean": round(float(ang[:, 1:].mean()), 3),
-        "joint_angle_deg": {n: round(float(ang[:, j].mean()), 3) for j, n in enumerate(MAJOR_JOINTS)},
+        **{f"joint_angle_deg.{n}": round(float(ang[:, j].mean()), 3) for j, n in enumerate(MAJOR_JOINTS)},
         **shp,
     }
     return out

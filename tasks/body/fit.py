@@ -456,6 +456,19 @@ def initial_pose(mask: np.ndarray, camera: Camera, body: BodyModel, edit: PoseKe
     return _result(en, best[1], params.frame, en.evals, time.perf_counter() - t0)
 
 
+class TruthPoseParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+@task(version=1)
+def truth_initial_pose(pose: "FittedBody", params: TruthPoseParams) -> PoseFit:
+    """The initial pose taken from a synthetic sequence's ground truth (an upper bound that
+    evaluation compares the user's preset against): `pose` is the synthetic BodyFrame, read
+    through FittedBody's identical fields."""
+    return PoseFit(root_translation=np.asarray(pose.root_translation, np.float32), rotvecs=np.asarray(pose.rotvecs, np.float32),
+                   frame=params.frame, energy=0.0, e_s=0.0, e_t=0.0, e_i=0.0, iou=0.0, evaluations=0, seconds=0.0)
+
+
 def _result(en: PoseEnergy, x: np.ndarray, frame: int, evals: int, seconds: float) -> PoseFit:
     e, e_s, e_t, e_i, sil = en.terms(x)
     _, t, r, _ = en.pose(x)
