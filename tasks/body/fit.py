@@ -128,6 +128,8 @@ class PoseFitParams(TaskParams):
     step_rad: float = Field(default=0.12, gt=0, description="initial simplex step of a rotation parameter [rad]")
     step_m: float = Field(default=0.04, gt=0, description="initial simplex step of a translation [m]")
     probe_rad: float = Field(default=0.25, ge=0, description="blocks: a compass-search pass of this step [rad] before each block's first simplex (0: none)")
+    probe_rounds: int = Field(default=2, ge=1, description="blocks: compass-search moves kept at most")
+    polish: float = Field(default=1.0, gt=0, le=1, description="blocks: evaluations of the later sweeps, as a fraction of block_evals")
     straighten: bool = Field(default=True, description="blocks: also start each limb straightened (elbow, wrist, knee, ankle at rest) and keep the better")
     guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
 
@@ -246,7 +248,7 @@ def _steps(space: PoseSpace, params: PoseFitParams) -> np.ndarray:
     return s
 
 
-def _probe(fun, y0: np.ndarray, step: float, n_trans: int, idx: np.ndarray, rounds: int = 2) -> np.ndarray:
+def _probe(fun, y0: np.ndarray, step: float, n_trans: int, idx: np.ndarray, rounds: int = 1) -> np.ndarray:
     """Compass search: every parameter moved by -step and +step (rotations [rad]; translations
     by a quarter of it [m]), the best single move kept if it lowers `fun`, `rounds` times.
     Gets a block out of the minimum where its distal joints compensate for a proximal one
@@ -304,10 +306,10 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 if not np.allclose(y, starts[0]):
                     starts.append(y)
             if params.probe_rad > 0 and sweep == 0:
-                starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx) for y0 in starts]
+                starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx, params.probe_rounds) for y0 in starts]
             best = None
             for y0 in starts:
-                y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals)
+                y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))
                 e = sub(y)
                 if best is None or e < best[0]:
                     best = (e, y)
@@ -431,27 +433,32 @@ def initial_pose(mask: np.ndarray, camera: Camera, body: BodyModel, edit: PoseKe
     no_smooth = params.energy.model_copy(update={"beta": 0.0})
     en = PoseEnergy(rig, poser, space, target, no_smooth, None)
     up = np.array([0, 0, 1.0]) if params.energy.floor else -camera.R[params.frame][1]
-    cands = []
-    for yaw in yaws:
+    def with_yaw(x: np.ndarray, yaw: float) -> np.ndarray:
         rr = r.copy()
         rr[0] = (Rotation.from_rotvec(up * yaw) * root).as_rotvec()
-        x = _place(target, poser, space, space.from_pose(np.zeros(3), rr), params.energy)
-        cands.append((en(x), x))
+        t, _ = space.to_pose(x, 0.0)
+        return space.from_pose(t, rr)
+
+    cands = []
+    for yaw in yaws:
+        x = _place(target, poser, space, with_yaw(space.from_pose(np.zeros(3), r), yaw), params.energy)
+        cands.append((en(x), x, yaw))
     cands.sort(key=lambda c: c[0])
-    # refine where the body stands and how it is turned (and, without a floor, how far away)
-    blk = np.asarray(space.blocks["root"])
-    steps = np.r_[np.full(space.n_trans, 0.05), np.full(3, 0.15)]
+    # refine where the body stands and its turn about the vertical (and, without a floor, how far
+    # away it is); the preset's own tilt stays, as the user gave it
+    nt = space.n_trans
     best = None
-    for _, x in cands[:3]:
+    for _, x, yaw in cands[:3]:
         def sub(y: np.ndarray, x=x) -> float:
-            z = x.copy()
-            z[blk] = y
+            z = with_yaw(x, float(y[nt]))
+            z[:nt] = y[:nt]
             return en(z)
-        x = x.copy()
-        x[blk] = _nelder_mead(sub, x[blk], steps, maxfev=params.refine_evals)
-        e = en(x)
+        y = _nelder_mead(sub, np.r_[x[:nt], yaw], np.r_[np.full(nt, 0.05), 0.15], maxfev=params.refine_evals)
+        z = with_yaw(x, float(y[nt]))
+        z[:nt] = y[:nt]
+        e = en(z)
         if best is None or e < best[0]:
-            best = (e, x)
+            best = (e, z)
     assert best is not None
     return _result(en, best[1], params.frame, en.evals, time.perf_counter() - t0)
 
