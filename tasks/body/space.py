@@ -132,8 +132,10 @@ def make_space(heads: np.ndarray, floor: bool) -> PoseSpace:
                 out += range(o, o + g.size)
         return tuple(out)
 
-    # limbs first: fitted first, the root would tilt the whole body to cover a moved limb
+    # first where the body stands (translation only: it cannot tilt), then the limbs (fitted
+    # before the root's rotation, which would tilt the whole body to cover a moved limb)
     blocks = {
+        "shift": tuple(range(space.n_trans)),
         **{f"arm.{s}": span(f"upperarm01.{s}", f"lowerarm01.{s}", f"wrist.{s}") for s in "LR"},
         **{f"leg.{s}": span(f"upperleg01.{s}", f"lowerleg01.{s}", f"foot.{s}") for s in "LR"},
         # the clavicles with the torso, after the arms: in an arm's block a shrug stood in for
