@@ -132,7 +132,8 @@ def test_pose_space_round_trip_and_excluded_twists(rig):
     y = np.zeros(space.size)
     y[idx] = 1.0
     assert abs(np.dot(space.to_pose(y)[1][INDEX["lowerarm01.L"]], d / np.linalg.norm(d))) < 1e-6
-    assert sorted(i for b in space.blocks.values() for i in b) == list(range(space.size))
+    assert {i for b in space.blocks.values() for i in b} == set(range(space.size))  # every parameter in a block
+    assert list(space.blocks)[0] == "shift" and space.blocks["shift"] == (0, 1)  # where it stands, first
 
 
 def test_keyframe_edits_are_validated():
