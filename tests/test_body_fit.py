@@ -439,3 +439,27 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     assert nodes["body/initial/000000"].task is truth_initial_pose
     assert nodes["body/initial/000000"].inputs["pose"].node == "synth/body/000000"
     assert nodes["body/pose/000001"].params.method == "nelder-mead"
+
+
+def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body):
+    """A real clip's default camera (at the origin, looking down +Z) defines no floor: the
+    initial pose stands anny upright, facing the camera, at the depth the mask's height gives."""
+    from tasks.body.fit import EnergyParams, InitialPoseParams, initial_pose
+    from tasks.body.rig import Poser, RigParams, build_rig
+    from tasks.body.silhouette import fit_view, rasterise
+    from tasks.body.fit import _upright
+
+    R = _upright(np.eye(3)).as_matrix()
+    assert np.linalg.det(R) == pytest.approx(1.0) and np.allclose(R @ [0, 0, 1], [0, -1, 0])  # body up = image up
+    assert np.allclose(R @ [0, -1, 0], [0, 0, -1])  # the body's front faces the camera
+    K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
+    cam = Camera(K=K[None], R=np.eye(3)[None], t=np.zeros((1, 3)), width=320, height=240)
+    rig = build_rig(body, Shape(), RigParams())
+    r = np.zeros((J, 3))
+    r[0] = _upright(np.eye(3)).as_rotvec()
+    v = Poser(rig).full(np.array([0.1, 0.0, 4.0]), r).astype(np.float64)
+    mask = rasterise(fit_view(cam, 0, 240).project(v)[0], rig.faces, 320, 240).astype(bool)
+    fit = initial_pose(mask, cam, body, PoseKeyframe(frame=0, preset="a_pose"),
+                       InitialPoseParams(frame=0, energy=EnergyParams(floor=False, fit_height=240), yaw_steps=4))
+    assert fit.iou > 0.8
+    assert abs(fit.root_translation[2] - 4.0) < 0.6

@@ -366,7 +366,8 @@ def _place(target: Target, poser: Poser, space: PoseSpace, x: np.ndarray, energy
         x[0], x[1] = foot[0] - low[0], foot[1] - low[1]
         return x
     h_px = ys.max() - ys.min() + 1
-    span = posed.proxy[:, 2].max() - posed.proxy[:, 2].min()
+    heights = posed.proxy @ -view.R[1]  # along the image's up
+    span = heights.max() - heights.min()
     depth = view.K[1, 1] * span / max(h_px, 1)
     u = np.array([xs.mean(), ys.mean(), 1.0])
     ray = view.R.T @ (Kinv @ u)
@@ -385,8 +386,9 @@ def _upright(camera_R: np.ndarray) -> Rotation:
     toward = -camera_R[2]  # from the scene to the camera
     front = toward - up * (toward @ up)
     front /= np.linalg.norm(front)
-    left = np.cross(up, -front)  # body +X
-    M = np.stack([left, -front, up], axis=1)  # columns: images of body X, Y, Z
+    back = -front
+    left = np.cross(back, up)  # body +X = Y x Z (a right-handed frame)
+    M = np.stack([left, back, up], axis=1)  # columns: images of body X, Y, Z
     return Rotation.from_matrix(M)
 
 
