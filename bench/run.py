@@ -359,6 +359,7 @@ def bench_fit(frames: int = 20) -> dict[str, float]:
     from tasks.metrics import mpjpe, pa_mpjpe
     from tasks.synth.recipes import plan_sequence, yoga
 
+    import cv2
     import torch
 
     torch.set_num_threads(1)  # one core: anny's forward pass in the shape fit, OpenCV's fills
