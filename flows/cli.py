@@ -269,7 +269,7 @@ def _parse_vec(text: str, what: str) -> tuple[float, float, float]:
 def edit_pose(
     seq: Annotated[str, typer.Argument(help="sequence name")],
     frame: Annotated[int, typer.Option("--frame", min=0, help="source frame number")],
-    preset: Annotated[str | None, typer.Option("--preset", help="a pose of the library: an initial pose (the body is aligned to the silhouette there)")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", help="a pose of the library (a_pose, t_pose, mountain, arms_up, forward_fold, warrior2, tree, walk_*, reach_left): an initial pose, aligned to the silhouette there")] = None,
     joint: Annotated[list[str] | None, typer.Option("--joint", help="a joint to pin at this frame (repeat with --rot for several)")] = None,
     rot: Annotated[list[str] | None, typer.Option("--rot", help="x,y,z rotation vector [rad] of the --joint before it (anny local-ref axes)")] = None,
     root_rotation: Annotated[str | None, typer.Option("--root-rotation", help="x,y,z: the body's global orientation, skipping the automatic turn search")] = None,

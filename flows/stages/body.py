@@ -41,7 +41,9 @@ from tasks.body.rig import Rig, RigParams
 from tasks.camera import Camera
 
 STAGE = "body"
-HOW = "give one with `reclothe edit pose SEQ --frame N --preset NAME` (presets: `reclothe edit pose --help`)"
+from tasks.synth.poses import POSES
+
+HOW = f"give one with `reclothe edit pose SEQ --frame N --preset NAME` (presets: {', '.join(sorted(POSES))})"
 #: a frame whose fitted silhouette overlaps the actor's mask less than this is flagged
 DIVERGED_IOU = 0.8
 
