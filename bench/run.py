@@ -170,6 +170,28 @@ def bench_segment(rgb: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     return out
 
 
+def time_stage(seq, store: Store, stage: str, workers: int) -> float:
+    """Wall seconds of `stage` of `seq` with every node of that stage computed, on `workers`
+    local workers (started beforehand); the stage's refs are dropped afterwards so the next
+    call computes it again. Earlier stages must already be in `store`."""
+    from flows.pipeline import augment
+
+    with Runner(store, scheduler="processes", workers=workers) as r:
+        r.executor()  # worker start-up is not the stage's time
+        for _ in range(2):  # a second time if the stage was cached from an earlier run
+            t0 = time.perf_counter()
+            ctx, _ = augment(seq, store, r, out_dir=None, stage=stage)
+            wall = time.perf_counter() - t0
+            nodes = [n.id for n in ctx.graph.nodes.values() if n.stage == stage]
+            ran = set(ctx.result.ran)
+            fresh = sum(1 for nid in nodes if nid in ran)
+            for nid in nodes:  # the next run computes the stage again
+                store.forget(ctx.result.keys[nid])
+            if fresh == len(nodes):
+                break
+    return round(wall, 2)
+
+
 def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, float]:
     """The segment stage of a whole sequence (its frames already rendered or decoded) on 1
     local worker, then again on 2: segment.<name>_1worker_s, _2workers_s, speedup_2workers.
@@ -190,20 +212,7 @@ def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, floa
             ctx, _ = augment(seq, store, r, out_dir=None, stage="synth" if seq.spec.source.kind == "synthetic" else "ingest")
         print(f"  {name} earlier stages ready: {time.perf_counter() - t0:.1f} s", flush=True)
         for workers, label in ((1, "1worker"), (2, "2workers")):
-            with Runner(store, scheduler="processes", workers=workers) as r:
-                r.executor()  # worker start-up is not the stage's time
-                for _ in range(2):  # a second time if the stage was cached from an earlier run
-                    t0 = time.perf_counter()
-                    ctx, _ = augment(seq, store, r, out_dir=None, stage="segment")
-                    wall = time.perf_counter() - t0
-                    seg = [n.id for n in ctx.graph.nodes.values() if n.stage == "segment"]
-                    ran = set(ctx.result.ran)
-                    fresh = sum(1 for nid in seg if nid in ran)
-                    for nid in seg:  # the next run computes the stage again
-                        store.forget(ctx.result.keys[nid])
-                    if fresh == len(seg):
-                        break
-                out[f"segment.{key}_{label}_s"] = round(wall, 2)
+            out[f"segment.{key}_{label}_s"] = time_stage(seq, store, "segment", workers)
             print(f"  {name} segment on {workers} worker(s): {out[f'segment.{key}_{label}_s']} s", flush=True)
         out[f"segment.{key}_speedup_2workers"] = round(out[f"segment.{key}_1worker_s"] / out[f"segment.{key}_2workers_s"], 3)
     return out
@@ -431,19 +440,7 @@ def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
         with Runner(store, scheduler="processes", workers=2) as r:
             augment(seq, store, r, out_dir=None, stage="segment")
         for workers, label in ((1, "1worker"), (2, "2workers")):
-            with Runner(store, scheduler="processes", workers=workers) as r:
-                r.executor()
-                for _ in range(2):
-                    t0 = time.perf_counter()
-                    ctx, _ = augment(seq, store, r, out_dir=None, stage="body")
-                    wall = time.perf_counter() - t0
-                    nodes = [n.id for n in ctx.graph.nodes.values() if n.stage == "body"]
-                    fresh = sum(1 for nid in nodes if nid in set(ctx.result.ran))
-                    for nid in nodes:
-                        store.forget(ctx.result.keys[nid])
-                    if fresh == len(nodes):
-                        break
-                out[f"body.{key}_{label}_s"] = round(wall, 2)
+            out[f"body.{key}_{label}_s"] = time_stage(seq, store, "body", workers)
             print(f"  {name} body on {workers} worker(s): {out[f'body.{key}_{label}_s']} s", flush=True)
         out[f"body.{key}_speedup_2workers"] = round(out[f"body.{key}_1worker_s"] / out[f"body.{key}_2workers_s"], 3)
     return out

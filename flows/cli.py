@@ -208,6 +208,18 @@ edit_app = typer.Typer(help="Add or replace keyframe edits in sequences/SEQ.edit
 app.add_typer(edit_app, name="edit")
 
 
+def _save_edit(sequence, kind: str, edit) -> None:
+    """Add `edit` to the sequence's edits file, atomically (never a half-written file)."""
+    from schemas.yamlio import dump_yaml
+
+    path = sequence.edits_path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".yaml.part")
+    tmp.write_text(dump_yaml(sequence.edits.with_edit(kind, edit)))
+    tmp.replace(path)
+    out_console.print(f"{kind.split('_')[0]} keyframe at frame {edit.frame} saved in {path}")
+
+
 def _parse_rect(text: str) -> tuple[int, int, int, int]:
     try:
         x, y, w, h = (int(v) for v in text.split(","))
@@ -233,7 +245,6 @@ def edit_mask(
 
     def go() -> None:
         from schemas.edits import MaskKeyframe
-        from schemas.yamlio import dump_yaml
 
         if (rect is None) == (png is None):
             _fail("give --rect x,y,w,h (GrabCut) or --png PATH, one of them", 2)
@@ -246,13 +257,7 @@ def edit_mask(
             edit = MaskKeyframe(frame=frame, mask=rel(png), rect=_parse_rect(rect) if rect else None, fg=rel(fg), bg=rel(bg))
         except ValueError as exc:
             _fail(str(exc), 2)
-        edits = sequence.edits.with_edit("mask_keyframes", edit)
-        path = sequence.edits_path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".yaml.part")
-        tmp.write_text(dump_yaml(edits))
-        tmp.replace(path)  # never a half-written edits file
-        out_console.print(f"mask keyframe at frame {frame} saved in {path}")
+        _save_edit(sequence, "mask_keyframes", edit)
 
     _guard(go)
 
@@ -283,7 +288,6 @@ def edit_pose(
 
     def go() -> None:
         from schemas.edits import PoseKeyframe
-        from schemas.yamlio import dump_yaml
         from tasks.body.fit import keyframe_rotvecs
 
         joints, rots = joint or [], rot or []
@@ -299,13 +303,7 @@ def edit_pose(
             keyframe_rotvecs(edit)
         except ValueError as exc:
             _fail(str(exc), 2)
-        edits = sequence.edits.with_edit("pose_keyframes", edit)
-        path = sequence.edits_path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".yaml.part")
-        tmp.write_text(dump_yaml(edits))
-        tmp.replace(path)  # never a half-written edits file
-        out_console.print(f"pose keyframe at frame {frame} saved in {path}")
+        _save_edit(sequence, "pose_keyframes", edit)
 
     _guard(go)
 

@@ -13,7 +13,6 @@ from flows.graph import Node, Out
 from flows.media import write_png
 from flows.stages import Context
 from flows.stages.synth import BODY
-from schemas.edits import PoseKeyframe
 from schemas.errors import InputError
 from tasks.body.fit import (
     EnergyParams,
@@ -98,7 +97,6 @@ def build(ctx: Context) -> bool:
     energy = EnergyParams(floor=floor_of(ctx))
     method = seq.spec.body.method
     ref = anchors[0]
-    starts: dict[int, Out] = {}
     inits: dict[int, Out] = {}
     synth = ctx.outputs.get("synth")
     truth_init = seq.spec.body.truth_init

@@ -16,7 +16,6 @@ from scipy.spatial.transform import Rotation
 
 from schemas.errors import InputError
 from tasks.body.joints import MAJOR_JOINTS, PARENTS, J
-from tasks.body.model import Shape
 from tasks.body.rig import Poser, Rig
 from tasks.camera import Camera
 
