@@ -1,0 +1,2 @@
+pose_keyframes:
+  - {frame: 0, preset: mountain}
