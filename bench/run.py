@@ -446,6 +446,77 @@ def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
     return out
 
 
+def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]:
+    """The lighting stage on one core (the process pinned to one CPU, so Embree and OpenCV use
+    one thread), on yoga frames rendered at 1080p from the true body: light.sample_s and
+    light.lights_s per frame, light.frame_s = sampling + one light estimate per albedo round
+    (the default: the thesis' round and one refinement), and light.albedo_s, the clustering of
+    a `sequence_frames`-frame sequence's samples (the rendered frames' samples repeated, each
+    copy with its own sensor noise: the real count and spread of samples)."""
+    import os
+
+    from schemas.sequence import LightSpec
+    from tasks.body.model import BodyModel
+    from tasks.camera import Camera
+    from tasks.light.albedo import AlbedoParams, estimate_albedo
+    from tasks.light.illum import LightParams, estimate_lights
+    from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
+    from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, dress_rest, pose_frame, render_frame, rest_body
+    from tasks.synth.recipes import plan_sequence, yoga
+    from tasks.synth.scene import ClothingParams, RoomParams, build_room
+
+    import cv2
+
+    body = BodyModel()
+    p = yoga()
+    plan = plan_sequence(p)
+    cam = Camera(K=plan.K, R=plan.R, t=plan.t, width=p.width, height=p.height)
+    rest = rest_body(body, ShapeParams(shape=p.shape))
+    clothing = dress_rest(rest, ClothingParams())
+    room = build_room(RoomParams())
+    picked = [40 + 60 * k for k in range(frames)]
+    shots = {}
+    for f in picked:
+        b = pose_frame(plan, body, PoseFrameParams(frame=f, shape=p.shape))
+        shot = render_frame(b, rest, clothing, room, plan, RenderFrameParams(frame=f, width=p.width, height=p.height))
+        shots[f] = (shot, PosedSurface(b.vertices, b.normals))
+    affinity = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(affinity)})
+    cv2.setNumThreads(1)
+    topo = MeshTopology(rest.faces)
+    out: dict[str, float] = {}
+    try:
+        samples, t_sample = {}, []
+        for f, (shot, surf) in shots.items():
+            t0 = time.perf_counter()
+            samples[f] = sample_colors(shot.rgb, shot.mask, surf, topo, cam, SampleParams(frame=f, floor=True))
+            t_sample.append(time.perf_counter() - t0)
+        rng = np.random.default_rng(0)
+        many = []
+        for k in range(sequence_frames):
+            s = samples[picked[k % len(picked)]]
+            noisy = np.clip(s.rgb * (1 + 0.02 * rng.standard_normal(s.rgb.shape, dtype=np.float32)), 0, None)
+            many.append(ColorSamples(rgb=noisy, valid=s.valid, ao=s.ao, cos_view=s.cos_view, frame=k))
+        t0 = time.perf_counter()
+        albedo = estimate_albedo(many, topo, shots[picked[0]][1], AlbedoParams())
+        out["light.albedo_s"] = round(time.perf_counter() - t0, 3)
+        t_light = []
+        for f, (shot, surf) in shots.items():
+            t0 = time.perf_counter()
+            estimate_lights(samples[f], albedo, surf, topo, cam, LightParams(frame=f, floor=True))
+            t_light.append(time.perf_counter() - t0)
+    finally:
+        os.sched_setaffinity(0, affinity)
+    rounds = 1 + LightSpec().refine
+    out["light.sample_s"] = round(float(np.mean(t_sample)), 3)
+    out["light.lights_s"] = round(float(np.mean(t_light)), 3)
+    out["light.frame_s"] = round(out["light.sample_s"] + rounds * out["light.lights_s"], 3)
+    out["light.samples_per_frame"] = int(np.mean([s.valid.sum() for s in samples.values()]))
+    print(f"  light: sampling {out['light.sample_s']} s + {rounds} x lights {out['light.lights_s']} s per 1080p frame; "
+          f"albedo of {sequence_frames} frames {out['light.albedo_s']} s", flush=True)
+    return out
+
+
 def machine() -> dict[str, object]:
     return {
         "machine.cpus": os.cpu_count() or 0,
@@ -460,10 +531,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
                          "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train), fit (initial "
-                         "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers)")
+                         "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers), "
+                         "light (colour sampling, lights and albedo clustering on one core)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
                          "reused; default: a temporary one, rendering first)")
@@ -488,6 +560,8 @@ def main() -> None:
         results.update(bench_fit(5 if a.quick else 20))
     if "body_sequence" in only:
         results.update(bench_body_sequence("yoga-small" if a.quick else "yoga", a.store))
+    if "light" in only:
+        results.update(bench_light(2 if a.quick else 3, 30 if a.quick else 299))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

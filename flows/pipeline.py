@@ -16,11 +16,15 @@ from store import Store
 
 
 def build(ctx: Context, stages: tuple[Stage, ...]) -> list[Stage]:
-    """Run the builders in order and return the stages built; stop at the first that cannot
-    go on (plan mode: it needs a node run first; any mode: it lacks user input, see ctx.blocked)."""
+    """Run the builders in order and return the stages built. Once the frames are known, a
+    stage that cannot go on (it says why in ctx.blocked: an edit it lacks) is skipped and
+    later stages that do not need it still build (lighting from a synthetic sequence's true
+    body needs no fitted body); otherwise (plan mode: a node must run first) the build stops."""
     built = []
     for stage in stages:
         if not stage.build(ctx):
+            if stage.name in ctx.blocked and "ingest" in ctx.outputs:
+                continue
             break
         built.append(stage)
     return built

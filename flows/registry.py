@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, body, ingest, markers, segment, synth
+from flows.stages import Context, body, ingest, light, markers, segment, synth
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,8 @@ STAGES: tuple[Stage, ...] = (
           markers.build, markers.export, markers.metrics),
     Stage("body", "shape and pose from silhouettes: initial pose edit, Nelder-Mead shape (MACRO, MICRO), pose chains; BVH, glTF",
           body.build, body.export, body.metrics, body.flags),
+    Stage("light", "albedo and lights from the posed body: colour samples, hue/SV k-means albedo, NNLS over 400 candidate lights, temporal filter",
+          light.build, light.export, light.metrics, light.flags),
 )
 
 

@@ -122,6 +122,17 @@ class BodySpec(_Model):
         default=False, description="synthetic sequences: start from the true pose at the initial-pose frames (an upper bound, for evaluation)")
 
 
+class LightSpec(_Model):
+    """How the lighting stage runs. `geometry`: `fitted` (the body stage's fit, what footage
+    has) or `truth` (a synthetic sequence's true body: separates the lighting's own errors
+    from the body fit's)."""
+
+    geometry: Literal["fitted", "truth"] = "fitted"
+    refine: int = Field(default=1, ge=0, le=4, description=(
+        "rounds of albedo refinement: the samples divided by their shading under the lights just recovered, "
+        "clustered again, the lights re-estimated (0: the thesis' single pass)"))
+
+
 class SequenceSpec(_Model):
     name: str = Field(pattern=NAME_PATTERN)
     description: str = ""
@@ -135,6 +146,7 @@ class SequenceSpec(_Model):
     edits: str | None = Field(default=None, description="edits file; default <spec stem>.edits.yaml beside the spec")
     segment: SegmentSpec = SegmentSpec()
     body: BodySpec = BodySpec()
+    light: LightSpec = LightSpec()
     markers: MarkerSpec | None = Field(default=None, description="marker-suit pose estimation (`reclothe markers ...`)")
 
     @field_validator("edits")

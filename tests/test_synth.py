@@ -152,6 +152,10 @@ def test_yoga_small_end_to_end_preview(tmp_path, monkeypatch):
     assert "h264" in probe and "yuv420p" in probe and "480x270" in probe
     body = tmp_path / "out" / "yoga-small" / "body"  # the body stage ran from sequences/yoga-small.edits.yaml
     assert all((body / f).stat().st_size > 0 for f in ("motion.bvh", "body.glb", "camera.json", "shape.json", "fit_sheet.png"))
+    light = tmp_path / "out" / "yoga-small" / "light"  # lit from the fitted body
+    assert all((light / f).stat().st_size > 0 for f in ("albedo.ply", "albedo.png", "lights.json", "light_sheet.png"))
+    lights = json.loads((light / "lights.json").read_text())
+    assert len(lights) == 30 and all(v["valid"] and v["lights"] for v in lights.values())
     res = CliRunner().invoke(app, ["eval", "yoga-small", "--sequences", str(ROOT / "sequences"), "--stage", "synth", "--json", "--scheduler", "sync"])
     m = json.loads(res.output)
     assert m["frames"] == 30 and m["joints_in_mask_frac"] > 0.95 and m["actor_luma_std"] > 1.0

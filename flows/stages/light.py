@@ -1,0 +1,270 @@
+"""Lighting stage: per-frame colour samples of the posed body -> one albedo node -> per-frame
+lights -> temporally smoothed lights (a chain of cheap nodes: a frame whose window has no
+valid samples takes the previous frame's lights) -> re-rendered check frames."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flows.graph import Node, Out
+from flows.media import write_png
+from flows.stages import Context
+from flows.stages.body import floor_of
+from schemas.errors import InputError
+from tasks.light.albedo import Albedo, AlbedoParams, estimate_albedo
+from tasks.light.illum import LightParams, Lights, SmoothParams, estimate_lights, smooth_lights
+from tasks.light.relight import Relit, RelightParams, relight_frame
+from tasks.light.sample import SampleParams, sample_colors
+
+STAGE = "light"
+
+
+def geometry(ctx: Context, which: str) -> tuple[dict[int, Out], Out] | str:
+    """(per-frame posed surfaces, the node whose `faces` is the topology) or why there are none."""
+    if which == "truth":
+        synth = ctx.outputs.get("synth")
+        if synth is None:
+            raise InputError(f"sequence {ctx.seq.name!r}: light.geometry 'truth' needs a synthetic sequence")
+        return synth["bodies"], synth["rest"]
+    body = ctx.outputs.get("body")
+    if body is None:
+        why = ctx.blocked.get("body", "the body stage has not been built")
+        return f"the lighting needs the fitted body: {why}"
+    return body["bodies"], body["rig"]
+
+
+def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
+    """Add the stage's nodes on the `which` geometry; returns its outputs (or why it cannot)."""
+    geo = geometry(ctx, which)
+    if isinstance(geo, str):
+        return geo
+    bodies, topo = geo
+    ing = ctx.outputs["ingest"]
+    masks: dict[int, Out] = ctx.outputs["segment"]["masks"]
+    indices = [f for f in ing["indices"] if f in bodies and f in masks]
+    camera: Out = ing["camera"]
+    floor = floor_of(ctx)
+    tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
+    samples: dict[int, Out] = {}
+    for f in indices:
+        n = ctx.add(Node(f"light/{tag}samples/{f:06d}", sample_colors, STAGE,
+                         inputs={"frame": ing["frames"][f], "mask": masks[f], "body": bodies[f], "topology": topo, "camera": camera},
+                         params=SampleParams(frame=f, floor=floor), frame=f))
+        samples[f] = Out(n.id)
+    shading: list[Out] | None = None
+    rounds = ctx.seq.spec.light.refine
+    for r in range(rounds + 1):  # round 0: the thesis' statistical albedo; then refinements
+        albedo = ctx.add(Node(f"light/{tag}albedo/{r}", estimate_albedo, STAGE,
+                              inputs={"samples": [samples[f] for f in indices], "topology": topo, "reference": bodies[indices[0]],
+                                      **({"shading": shading} if shading is not None else {})},
+                              params=AlbedoParams()))
+        raw: dict[int, Out] = {}
+        for f in indices:
+            n = ctx.add(Node(f"light/{tag}raw/{r}/{f:06d}", estimate_lights, STAGE,
+                             inputs={"samples": samples[f], "albedo": Out(albedo.id), "body": bodies[f], "topology": topo, "camera": camera},
+                             params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
+            raw[f] = Out(n.id, "lights")
+        shading = [Out(raw[f].node, "shading") for f in indices]
+    fps = float(ing.get("fps") or 25.0)
+    reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]
+    lights: dict[int, Out] = {}
+    prev = None
+    for k, f in enumerate(indices):
+        window = [raw[g] for g in indices[max(0, k - reach): k + reach + 1]]
+        n = ctx.add(Node(f"light/{tag}lights/{f:06d}", smooth_lights, STAGE,
+                         inputs={"window": window, **({"previous": prev} if prev is not None else {})},
+                         params=SmoothParams(frame=f, fps=fps), frame=f))
+        lights[f] = prev = Out(n.id)
+    from tasks.ingest.contact import sample_frames
+
+    shown = sample_frames(indices)
+    relit: dict[int, Out] = {}
+    for f in shown:
+        n = ctx.add(Node(f"light/{tag}relit/{f:06d}", relight_frame, STAGE,
+                         inputs={"frame": ing["frames"][f], "mask": masks[f], "body": bodies[f], "topology": topo,
+                                 "albedo": Out(albedo.id), "lights": lights[f], "samples": samples[f], "camera": camera},
+                         params=RelightParams(frame=f), frame=f))
+        relit[f] = Out(n.id)
+    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "raw": raw, "lights": lights,
+            "relit": relit, "bodies": bodies, "topology": topo}
+
+
+def build(ctx: Context) -> bool:
+    if "segment" not in ctx.outputs:
+        return False
+    main = build_variant(ctx, ctx.seq.spec.light.geometry)
+    if isinstance(main, str):
+        ctx.blocked[STAGE] = (f"{main}; or, on a synthetic sequence, light from the true body with "
+                              "`light: {geometry: truth}` in its spec")
+        return False
+    ctx.outputs[STAGE] = main
+    if ctx.evaluates(STAGE) and "synth" in ctx.outputs:  # both geometries, to separate fit errors from lighting errors
+        other = "truth" if main["geometry"] == "fitted" else "fitted"
+        alt = build_variant(ctx, other)
+        if not isinstance(alt, str):
+            main["other"] = alt
+    return True
+
+
+def flags(ctx: Context) -> list[str]:
+    """Frames whose raw lights had no valid colour sample (they borrow their neighbours')."""
+    o = ctx.outputs[STAGE]
+    bad = [f for f, ref in sorted(o["raw"].items()) if ref.node in ctx.result.digests and not ctx.read(ref, Lights).valid]
+    if not bad:
+        return []
+    shown = ", ".join(map(str, bad[:15])) + (" ..." if len(bad) > 15 else "")
+    return [f"light: {len(bad)} frame(s) had no valid colour sample of the body and take their neighbours' lights: {shown}"]
+
+
+def export(ctx: Context, out_dir: Path) -> list[Path]:
+    """out/SEQ/light/: albedo.ply (the first frame's body coloured with the albedo), albedo.png
+    (front and back; the truth below on synthetic sequences), lights.json (per frame: active
+    lights, ambient), light_sheet.png (sampled frames: the frame beside the body re-rendered
+    under its lights, the lights as the camera sees them inset)."""
+    import trimesh
+
+    from tasks.ingest.contact import ContactSheetParams, contact_sheet
+    from tasks.light.relight import albedo_views, light_map
+    from tasks.light.sample import PosedSurface
+    from tasks.render.color import linear_to_srgb8
+
+    o = ctx.outputs[STAGE]
+    d = out_dir / STAGE
+    d.mkdir(parents=True, exist_ok=True)
+    alb: Albedo = ctx.read(o["albedo"], Albedo)
+    faces = ctx.read(o["topology"])["faces"]
+    first: PosedSurface = ctx.read(o["bodies"][o["frames"][0]], PosedSurface)
+    display = np.clip(alb.rgb / max(1.0, float(np.percentile(alb.rgb.max(1), 99))), 0, 1)
+    colours = np.concatenate([linear_to_srgb8(display), np.full((len(display), 1), 255, np.uint8)], 1)
+    trimesh.Trimesh(first.vertices, faces, vertex_colors=colours, process=False).export(d / "albedo.ply")
+    views = albedo_views(first.vertices, faces, display)
+    synth = ctx.outputs.get("synth")
+    if synth is not None:
+        truth = ctx.read(synth["clothing"])["albedo"]
+        views = np.concatenate([views, albedo_views(first.vertices, faces, truth)], 0)
+    write_png(d / "albedo.png", views)
+    cam = ctx.read(ctx.outputs["ingest"]["camera"])
+    per_frame = {}
+    for f in o["frames"]:
+        L: Lights = ctx.read(o["lights"][f], Lights)
+        on = np.nonzero(L.intensity.max(1) > 0)[0]
+        per_frame[str(f)] = {"valid": L.valid, "ambient": [round(float(a), 5) for a in L.ambient],
+                             "lights": [{"position": [round(float(x), 4) for x in L.positions[j]],
+                                         "intensity": [round(float(x), 4) for x in L.intensity[j]]} for j in on]}
+    (d / "lights.json").write_text(json.dumps(per_frame, indent=1))
+    tiles, labels = [], []
+    for f, ref in sorted(o["relit"].items()):
+        r: Relit = ctx.read(ref, Relit)
+        L = ctx.read(o["lights"][f], Lights)
+        h, w = r.image.shape[:2]
+        import cv2
+
+        src = cv2.resize(ctx.read(ctx.outputs["ingest"]["frames"][f], np.ndarray), (w, h), interpolation=cv2.INTER_AREA)
+        pair = np.concatenate([src, r.image], 1)
+        m = light_map(L, cam["R"][f], size=min(h, w, max(64, h // 3)))
+        pair[: m.shape[0], -m.shape[1]:] = m
+        tiles.append(pair)
+        labels.append(f)
+    paths = [d / "albedo.ply", d / "albedo.png", d / "lights.json"]
+    if tiles:
+        write_png(d / "light_sheet.png", contact_sheet(tiles, ContactSheetParams(labels=tuple(labels), columns=2, tile_width=640)))
+        paths.append(d / "light_sheet.png")
+    return paths
+
+
+def _wall(ctx: Context, refs: list[Out]) -> list[float]:
+    out = []
+    for r in refs:
+        key = ctx.result.keys.get(r.node)
+        m = ctx.store.manifest(key) if key else None
+        if m is not None:
+            out.append(m.wall_s)
+    return out
+
+
+def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
+    from tasks.light.illum import dominant_direction
+    from tasks.light.relight import true_dominant, unwrap_azimuth
+    from tasks.metrics import hsv_errors, light_direction_error_deg
+    from tasks.render.color import linear_to_srgb
+
+    frames = o["frames"]
+    alb: Albedo = ctx.read(o["albedo"], Albedo)
+    lights = {f: ctx.read(o["lights"][f], Lights) for f in frames}
+    raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
+    relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
+    per_frame = [a + b for a, b in zip(_wall(ctx, [o["samples"][f] for f in frames]), _wall(ctx, [o["raw"][f] for f in frames]))]
+    albedo_wall = _wall(ctx, [o["albedo"]])
+    out: dict[str, float] = {
+        "frames": len(frames),
+        "albedo_seen_frac": round(float(alb.seen.mean()), 5),
+        "albedo_labels_used": int(len(np.unique(alb.label))),
+        "samples_per_frame": round(alb.samples / max(1, len(frames)), 1),
+        "lights_active_mean": round(float(np.mean([lights[f].active for f in frames])), 3),
+        "raw_lights_active_mean": round(float(np.mean([raw[f].active for f in frames])), 3),
+        "frames_without_samples": sum(1 for f in frames if not raw[f].valid),
+        "residual_mean": round(float(np.mean([raw[f].residual for f in frames if raw[f].valid] or [0.0])), 6),
+        "relit_psnr_db": round(float(np.mean(relit)), 3) if relit else 0.0,
+        "relit_frames": len(relit),
+        "s_per_frame": round(float(np.mean(per_frame)), 4) if per_frame else 0.0,
+        "albedo_s": round(albedo_wall[0], 3) if albedo_wall else 0.0,
+    }
+    synth = ctx.outputs.get("synth")
+    if synth is None:
+        return out
+    truth_rgb = ctx.read(synth["clothing"])["albedo"]
+    est = np.clip(alb.rgb / max(1.0, float(np.percentile(alb.rgb.max(1), 99))), 0, 1)
+    errs = hsv_errors(linear_to_srgb(est), linear_to_srgb(truth_rgb))
+    seen = alb.seen
+    errs_seen = hsv_errors(linear_to_srgb(est[seen]), linear_to_srgb(truth_rgb[seen])) if seen.any() else errs
+    plan = ctx.read(synth["plan"])
+    from tasks.light.sample import PosedSurface
+
+    est_dir, true_dir, chroma = [], [], []
+    for f in frames:
+        centre = ctx.read(synth["bodies"][f], PosedSurface).vertices.mean(0)
+        t = true_dominant(plan["light_pos"][f], plan["light_rgb"][f], centre)
+        e = dominant_direction(lights[f])
+        est_dir.append(e)
+        true_dir.append(t)
+        d2 = ((plan["light_pos"][f] - centre[None]) ** 2).sum(1)
+        true_col = (plan["light_rgb"][f] / d2[:, None]).sum(0)
+        est_col = lights[f].intensity.sum(0).astype(np.float64)
+        if est_col.sum() > 0:
+            chroma.append(float(np.abs(est_col / est_col.sum() - true_col / true_col.sum()).sum()))
+    est_dir, true_dir = np.array(est_dir), np.array(true_dir)
+    lit = np.linalg.norm(est_dir, axis=1) > 0
+    ang = light_direction_error_deg(est_dir[lit], true_dir[lit]) if lit.any() else np.array([180.0])
+    out |= {
+        **{k: round(v, 5) for k, v in errs.items()},
+        **{f"seen.{k}": round(v, 5) for k, v in errs_seen.items()},
+        "light_dir_err_deg_median": round(float(np.median(ang)), 3),
+        "light_dir_err_deg_mean": round(float(np.mean(ang)), 3),
+        "light_color_err": round(float(np.mean(chroma)), 5) if chroma else 1.0,
+    }
+    az_t = unwrap_azimuth(true_dir)
+    if np.ptp(az_t) > np.radians(30) and lit.all():  # the true light moves: does the recovered one follow?
+        out["light_azimuth_corr"] = round(float(np.corrcoef(unwrap_azimuth(est_dir), az_t)[0, 1]), 5)
+    return out
+
+
+COMPARED = ("hue_err", "sat_err", "val_err_scaled", "light_dir_err_deg_median", "light_color_err")
+
+
+def metrics(ctx: Context) -> dict[str, float] | None:
+    o = ctx.outputs[STAGE]
+    out: dict[str, Any] = {"geometry_truth": o["geometry"] == "truth", **variant_metrics(ctx, o)}
+    if "other" in o:
+        other = variant_metrics(ctx, o["other"])
+        name = o["other"]["geometry"]
+        out |= {f"{name}_geometry.{k}": v for k, v in other.items()}
+        truth, fitted = (other, out) if name == "truth" else (out, other)
+        for k in COMPARED:
+            if k in truth and k in fitted and truth[k] > 0:
+                out[f"fitted_over_truth.{k}"] = round(fitted[k] / truth[k], 4)
+    return out

@@ -1,0 +1,198 @@
+"""Statistical surface albedo from the colour samples of a whole sequence (thesis §5.2.2-5.2.3).
+
+1. Every valid sample's brightness V is divided by the vertex's ambient-occlusion ratio in
+   that frame (§5.2.1), in linear RGB.
+2. k-means of the samples' hue, as the point (cos 2πh, sin 2πh), into kH = 20 clusters.
+3. Inside each hue cluster, k-means of (S, V) into kSV = 3 shades: kH·kSV albedo candidates,
+   each the (circular-mean hue, S, V) of its samples.
+4. Each vertex takes the candidate most of its samples fell into (shadows and highlights
+   that pass over a vertex are outvoted).
+5. Vertices never sampled take the label of their nearest already-labelled mesh neighbour,
+   grown region by region until the mesh is covered; a part of the mesh that no labelled
+   vertex connects to (a separate shell) takes its nearest labelled vertex in space.
+
+The k-means centres are fitted on a seeded subset of the samples (`fit_samples`), then every
+sample is assigned to its nearest centre: deterministic and fast on millions of samples.
+The output is quantised (HSV to 1/4096) so that unchanged inputs give identical bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+from scipy.cluster.vq import kmeans2, vq
+from scipy.spatial import cKDTree
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface
+from tasks.render.color import hsv_to_rgb, rgb_to_hsv
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Albedo:
+    """Per-vertex albedo of the body's V vertices.
+
+    rgb (V, 3) float32 linear albedo (up to one global scale: see §5.2.4); hsv (V, 3) float32
+    the same in HSV, H a fraction of a turn; label (V,) int16 the candidate it took (index into
+    centres); seen (V,) bool the vertex had samples (else hole-filled); votes (V,) int32 its
+    samples; centres (K, 3) float32 HSV of the kH·kSV candidates (unused ones included);
+    frames: the frames whose samples were used; samples: how many."""
+
+    rgb: np.ndarray
+    hsv: np.ndarray
+    label: np.ndarray
+    seen: np.ndarray
+    votes: np.ndarray
+    centres: np.ndarray
+    frames: list[int]
+    samples: int
+
+
+class AlbedoParams(TaskParams):
+    k_hue: int = Field(default=20, ge=1, description="thesis §5.2.2: hue clusters kH")
+    k_sv: int = Field(default=3, ge=1, description="thesis §5.2.2: saturation/value clusters kSV per hue cluster")
+    ao_normalise: bool = Field(default=True, description="thesis §5.2.1: divide V by the vertex's ambient-occlusion ratio (without `shading`)")
+    min_shading: float = Field(default=0.15, ge=0, lt=1, description="with `shading`: drop samples shaded less than this fraction of their frame's median")
+    ao_min: float = Field(default=0.25, gt=0, le=1, description="ambient-occlusion ratios below this count as this (no division blow-up)")
+    fit_samples: int = Field(default=200_000, ge=1000, description="samples the k-means centres are fitted on (seeded subset)")
+    iterations: int = Field(default=30, ge=1, description="k-means iterations")
+    seed: int = 0
+
+
+def _kmeans(x: np.ndarray, k: int, params: AlbedoParams, rng: np.random.Generator) -> np.ndarray:
+    """Centres (k', d) of `x` (N, d), k' <= k (fewer when x has fewer distinct points)."""
+    fit = x if len(x) <= params.fit_samples else x[rng.choice(len(x), params.fit_samples, replace=False)]
+    k = max(1, min(k, len(np.unique(np.round(fit, 5), axis=0))))
+    if k == 1:
+        return fit.mean(0, keepdims=True)
+    centres, labels = kmeans2(fit.astype(np.float64), k, iter=params.iterations, minit="++", seed=rng, missing="raise")
+    used = np.unique(labels)
+    return centres[used]
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) int64 unique undirected edges of a triangle mesh."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    e.sort(axis=1)
+    return np.unique(e, axis=0)
+
+
+def grow_labels(label: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Fill label -1 vertices (§5.2.3): each unlabelled vertex next to labelled ones takes the
+    label of the closest such neighbour, repeated until nothing changes; what remains (mesh
+    parts no labelled vertex reaches) takes the nearest labelled vertex in space."""
+    out = label.copy()
+    if (out >= 0).all():
+        return out
+    if not (out >= 0).any():
+        raise InputError("grow_labels: no vertex is labelled, nothing to grow from")
+    e = mesh_edges(faces)
+    both = np.concatenate([e, e[:, ::-1]])  # directed: (to fill, neighbour)
+    length = np.linalg.norm(vertices[both[:, 0]] - vertices[both[:, 1]], axis=1)
+    while True:
+        cand = (out[both[:, 0]] < 0) & (out[both[:, 1]] >= 0)
+        if not cand.any():
+            break
+        a, b, d = both[cand, 0], both[cand, 1], length[cand]
+        order = np.lexsort((b, d, a))  # per vertex to fill: nearest neighbour first (ties: lowest index)
+        a, b = a[order], b[order]
+        first = np.r_[True, a[1:] != a[:-1]]
+        out[a[first]] = out[b[first]]
+    rest = out < 0
+    if rest.any():
+        have = np.nonzero(~rest)[0]
+        _, j = cKDTree(vertices[have]).query(vertices[rest])
+        out[rest] = out[have[j]]
+    return out
+
+
+@task(version=1, libraries=("scipy",))
+def estimate_albedo(samples: list[ColorSamples], topology: MeshTopology, reference: PosedSurface,
+                    params: AlbedoParams, shading: list[np.ndarray] | None = None) -> Albedo:
+    """Albedo of every vertex from the samples of all frames; `reference` (a posed body of the
+    sequence) gives the mesh distances the hole filling grows along.
+
+    With `shading` (per frame (V, 3) float32, what estimate_lights returns), every sample is
+    first divided by its shading under the frame's recovered lights, channel by channel,
+    instead of by its ambient occlusion (beyond the thesis: the refinement round). That
+    divides out the lights' colours and the vertex's self-shadowing, which a statistical vote
+    cannot separate from the surface's own colour."""
+    if not samples:
+        raise InputError("estimate_albedo needs the colour samples of at least one frame, got none")
+    V = len(reference.vertices)
+    frames = [int(s.frame) for s in samples]
+    for s in samples:
+        if s.rgb.shape != (V, 3) or s.valid.shape != (V,) or s.ao.shape != (V,):
+            raise InputError(f"colour samples of frame {s.frame}: expected rgb ({V}, 3), valid and ao ({V},) for the "
+                             f"reference body's {V} vertices, got {s.rgb.shape}, {s.valid.shape}, {s.ao.shape}")
+    keep = [s.valid for s in samples]
+    if shading is not None:
+        if len(shading) != len(samples) or any(np.shape(sh) != (V, 3) for sh in shading):
+            raise InputError(f"estimate_albedo: shading must be one ({V}, 3) array per frame of samples ({len(samples)}), "
+                             f"got {[np.shape(sh) for sh in shading][:3]}... ({len(shading)})")
+        lum = [sh @ np.array([0.2126, 0.7152, 0.0722], np.float32) for sh in shading]
+        keep = [k & (lm > params.min_shading * (np.median(lm[k]) if k.any() else 0.0)) & (sh.min(1) > 0)
+                for k, lm, sh in zip(keep, lum, shading)]
+    vert = np.concatenate([np.nonzero(k)[0] for k in keep])
+    if vert.size == 0:
+        raise InputError(f"estimate_albedo: no frame has a valid colour sample (frames used: {_ranges(frames)}); "
+                         "is the body visible and inside the actor's mask?")
+    rgb = np.concatenate([s.rgb[k] for s, k in zip(samples, keep)]).astype(np.float32)
+    if shading is not None:
+        rgb = rgb / np.concatenate([sh[k] for sh, k in zip(shading, keep)]).astype(np.float32)
+    elif params.ao_normalise:
+        ao = np.concatenate([s.ao[k] for s, k in zip(samples, keep)])
+        rgb = rgb / np.maximum(ao, params.ao_min)[:, None]
+    hsv = rgb_to_hsv(rgb)
+    rng = np.random.default_rng(params.seed)
+    # stage 1: hue on the unit circle
+    ang = 2 * np.pi * hsv[:, 0].astype(np.float64)
+    circ = np.stack([np.cos(ang), np.sin(ang)], 1)
+    hue_centres = _kmeans(circ, params.k_hue, params, rng)
+    hue_label, _ = vq(circ, hue_centres)
+    # stage 2: (S, V) inside each hue cluster
+    centres, label = [], np.empty(len(hsv), np.int64)
+    for j in range(len(hue_centres)):
+        sel = np.nonzero(hue_label == j)[0]
+        h = float(np.arctan2(circ[sel, 1].mean(), circ[sel, 0].mean()) / (2 * np.pi)) % 1.0
+        sv = hsv[sel, 1:].astype(np.float64)
+        sv_centres = _kmeans(sv, params.k_sv, params, rng)
+        sub, _ = vq(sv, sv_centres)
+        label[sel] = len(centres) + sub
+        centres += [(h, c[0], c[1]) for c in sv_centres]
+    centres = np.asarray(centres, np.float64)
+    K = len(centres)
+    # stage 3: per-vertex majority vote
+    votes = np.bincount(vert * K + label, minlength=V * K).reshape(V, K)
+    count = votes.sum(1)
+    seen = count > 0
+    vlabel = np.where(seen, votes.argmax(1), -1)
+    vlabel = grow_labels(vlabel, reference.vertices.astype(np.float64), topology.faces)
+    q = 4096.0
+    centres = (np.round(centres * q) / q).astype(np.float32)
+    centres[:, 0] %= 1.0
+    out_hsv = centres[vlabel]
+    log.info("albedo: %d samples of %d frames, %d/%d vertices seen, %d candidates, %d used",
+             len(hsv), len(frames), int(seen.sum()), V, K, len(np.unique(vlabel)))
+    return Albedo(rgb=hsv_to_rgb(out_hsv), hsv=out_hsv, label=vlabel.astype(np.int16), seen=seen, votes=count.astype(np.int32),
+                  centres=centres, frames=frames, samples=int(len(hsv)))
+
+
+def _ranges(frames: list[int]) -> str:
+    """'0-4, 7, 9-10' of sorted frame numbers."""
+    f = sorted(set(frames))
+    out, i = [], 0
+    while i < len(f):
+        j = i
+        while j + 1 < len(f) and f[j + 1] == f[j] + 1:
+            j += 1
+        out.append(str(f[i]) if i == j else f"{f[i]}-{f[j]}")
+        i = j + 1
+    return ", ".join(out)

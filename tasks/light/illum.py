@@ -1,0 +1,277 @@
+"""Per-frame scene illumination from the posed body, its albedo and the frame (thesis §5.3).
+
+Candidate lights: L = 400 point lights on a hemisphere about the body's centre, oriented
+toward the camera, placed equidistantly by a golden spiral [SP06] at `radius` (a room-scale
+distance; the thesis gives none). Where the world has a floor, candidates below it are
+dropped (no light shines from inside the floor).
+
+The linear system (Eq. 5.2) per colour channel c: for an equidistant subset of the frame's
+validly sampled vertices (one per `spacing` cube), row i, column j is the Lambertian
+radiance a light of unit intensity j gives vertex i,
+
+    A_ij = rho_ic * max(0, n_i . l_ij) / (pi d_ij^2) * vis_ij,
+
+the same units as our renderer (tasks/render/embree.py), so the recovered intensities drive
+it directly. vis_ij is the light's visibility from the vertex, by an Embree shadow ray
+against the body: the body shadows itself (an arm over the torso, the far side of a limb),
+and without it lights on the far side of a limb would be credited to the near side. One more
+column, rho_ic * ao_i, is the ambient light (our renderer's ambient term; beyond the thesis,
+which has none, but a real room always has some). b_ic is the vertex's colour in the frame.
+
+x_c >= 0 comes from non-negative least squares [LH95] (scipy.optimize.nnls). The thesis'
+extra constraint that keeps the number of active lights small is a cardinality constraint
+here: lights whose share of the rendered radiance is below `min_share` are dropped and the
+system re-solved on the rest, until none is below it, and at most `max_lights` stay.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+from scipy.optimize import nnls
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.camera import Camera
+from tasks.light.albedo import Albedo
+from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, camera_centre, check_surface
+from tasks.render.embree import EPS, Mesh, Scene
+
+GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
+#: luminance weights of linear RGB (Rec. 709)
+LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+@dataclass(frozen=True)
+class Lights:
+    """A frame's illumination: positions (L, 3) float32 [m] world of the candidate point
+    lights, intensity (L, 3) float32 linear RGB [W/sr] (0: inactive), ambient (3,) float32
+    ambient radiance factor; centre (3,) float32 [m] the body centre the hemisphere is built
+    about; valid: the frame had samples to estimate from (else the lights are borrowed, see
+    smooth_lights); residual: RMS of Ax - b over the samples (linear units); points: rows of
+    the system; active: lights with nonzero intensity; frame: the frame index."""
+
+    positions: np.ndarray
+    intensity: np.ndarray
+    ambient: np.ndarray
+    centre: np.ndarray
+    valid: bool
+    residual: float
+    points: int
+    active: int
+    frame: int
+
+    def directions(self) -> np.ndarray:
+        """(L, 3) float32 unit directions from the centre to each candidate."""
+        d = self.positions - self.centre[None]
+        return (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+class LightParams(TaskParams):
+    frame: int = Field(ge=0)
+    count: int = Field(default=400, ge=1, description="thesis §5.3: L candidate lights on the hemisphere")
+    radius: float = Field(default=3.0, gt=0, description="distance of the candidates from the body's centre [m]")
+    cap_deg: float = Field(default=90.0, gt=0, le=180, description="half-angle of the cap of candidates about the camera direction (90: the thesis' hemisphere)")
+    floor: bool = Field(default=False, description="the world has a floor at z = 0: drop candidates below it")
+    spacing: float = Field(default=0.03, gt=0, description="one surface point per cube of this side [m] (the equidistant subset)")
+    shadows: bool = Field(default=True, description="shadow rays against the body in A")
+    ambient: bool = Field(default=True, description="an ambient column in A (beyond the thesis)")
+    min_share: float = Field(default=0.02, ge=0, lt=1, description="drop lights giving less than this share of the rendered radiance, re-solve")
+    max_lights: int = Field(default=12, ge=1, description="at most this many active lights")
+
+
+def golden_hemisphere(count: int, pole: np.ndarray, cap_deg: float = 90.0) -> np.ndarray:
+    """(count, 3) float64 unit directions spread evenly (golden spiral, equal area) over the
+    spherical cap of half-angle `cap_deg` about the unit vector `pole` (3,)."""
+    i = np.arange(count) + 0.5
+    zmin = np.cos(np.radians(cap_deg))
+    z = 1.0 - i / count * (1.0 - zmin)
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = i * GOLDEN_ANGLE
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    p = np.asarray(pole, np.float64)
+    p = p / np.linalg.norm(p)
+    a = np.array([0.0, 0.0, 1.0]) if abs(p[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    t1 = np.cross(a, p)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(p, t1)
+    return local[:, :1] * t1 + local[:, 1:2] * t2 + local[:, 2:] * p
+
+
+def candidate_lights(centre: np.ndarray, camera_pos: np.ndarray, params: LightParams) -> np.ndarray:
+    """(L', 3) float32 candidate positions [m] about `centre`, facing `camera_pos`."""
+    pole = np.asarray(camera_pos, np.float64) - np.asarray(centre, np.float64)
+    if np.linalg.norm(pole) < 1e-9:
+        raise InputError("candidate_lights: the camera sits at the body's centre, the hemisphere has no direction")
+    pos = np.asarray(centre, np.float64)[None] + params.radius * golden_hemisphere(params.count, pole, params.cap_deg)
+    if params.floor:
+        pos = pos[pos[:, 2] > 0.0]
+    return pos.astype(np.float32)
+
+
+def equidistant_subset(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices into points (P, 3): the first point of every occupied cube of side `spacing`."""
+    cell = np.floor(points / spacing).astype(np.int64)
+    _, first = np.unique(cell, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def light_transport(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, scene: Scene | None) -> np.ndarray:
+    """(P, L) float32: irradiance / pi a unit-intensity point light at `lights` (L, 3) gives
+    each point (P, 3) with unit normal (P, 3), zero where `scene` blocks the way."""
+    to = lights[None].astype(np.float64) - points[:, None].astype(np.float64)
+    d = np.linalg.norm(to, axis=2)
+    cos = np.einsum("pld,pd->pl", to, normals.astype(np.float64)) / np.maximum(d, 1e-12)
+    G = np.where(cos > 0, cos / (np.pi * np.maximum(d, 1e-12) ** 2), 0.0)
+    if scene is not None:
+        p, l = np.nonzero(G > 0)
+        if p.size:
+            dirs = (to[p, l] / d[p, l, None]).astype(np.float32)
+            start = (points[p] + normals[p] * EPS * 10).astype(np.float32)
+            blocked = scene.occluded(start, dirs, (d[p, l] - EPS * 20).astype(np.float32))
+            G[p[blocked], l[blocked]] = 0.0
+    return G.astype(np.float32)
+
+
+def solve_lights(G: np.ndarray, albedo: np.ndarray, b: np.ndarray, ambient_col: np.ndarray | None,
+                 params: LightParams) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per channel NNLS of (albedo * [G | ambient]) x = b with the cardinality pruning:
+    intensities (L, 3), ambient (3,), RMS residual."""
+    P, L = G.shape
+    cols = np.concatenate([G, ambient_col[:, None]], 1) if ambient_col is not None else G
+    active = np.arange(L)
+    x = np.zeros((cols.shape[1], 3))
+    for _ in range(L + 1):
+        keep = np.r_[active, [L]] if ambient_col is not None else active
+        x = np.zeros((cols.shape[1], 3))
+        for c in range(3):
+            A = cols[:, keep].astype(np.float64) * albedo[:, c:c + 1]
+            x[keep, c], _ = nnls(A, b[:, c].astype(np.float64), maxiter=50 * len(keep))
+        # each light's share of the rendered luminance
+        contrib = ((albedo.T @ cols[:, :L]).T * x[:L]) @ LUMA
+        total = contrib.sum()
+        if total <= 0:
+            break
+        share = contrib / total
+        lit = active[share[active] > 0]
+        drop = lit[share[lit] < params.min_share]
+        if len(lit) > params.max_lights:
+            order = lit[np.argsort(-share[lit], kind="stable")]
+            drop = np.union1d(drop, order[params.max_lights:])
+        new = np.setdiff1d(lit, drop)
+        if len(new) == len(active) or len(new) == 0:
+            break
+        active = new
+    pred = (cols @ x)  # (P, 3) before albedo
+    res = float(np.sqrt(np.mean((pred * albedo - b) ** 2)))
+    amb = x[L] if ambient_col is not None else np.zeros(3)
+    return x[:L].astype(np.float32), amb.astype(np.float32), res
+
+
+@task(version=1, libraries=("embreex", "scipy"))
+def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, topology: MeshTopology, camera: Camera,
+                    params: LightParams) -> tuple[Lights, np.ndarray]:
+    """The frame's lights from its colour samples, the sequence's albedo and the posed body;
+    and the shading (V, 3) float32 they give every validly sampled vertex (irradiance / pi
+    per channel, shadows included, ambient term included; 0 elsewhere), which a refined
+    albedo divides the samples by."""
+    i = params.frame
+    check_surface(body, topology.faces, f"frame {i} body")
+    V = len(body.vertices)
+    if samples.valid.shape != (V,) or albedo.rgb.shape != (V, 3):
+        raise InputError(f"frame {i}: samples ({samples.valid.shape}) and albedo ({albedo.rgb.shape}) must cover the body's {V} vertices")
+    v = body.vertices.astype(np.float32)
+    n = body.normals / np.maximum(np.linalg.norm(body.normals, axis=1, keepdims=True), 1e-12)
+    centre = v.mean(0)
+    positions = candidate_lights(centre, camera_centre(camera, i), params)
+    L = len(positions)
+    idx = np.nonzero(samples.valid)[0]
+    shading = np.zeros((V, 3), np.float32)
+    if idx.size < 8:  # nothing to estimate from: the smoothing node borrows a neighbour's lights
+        return Lights(positions=positions, intensity=np.zeros((L, 3), np.float32), ambient=np.zeros(3, np.float32),
+                      centre=centre, valid=False, residual=0.0, points=int(idx.size), active=0, frame=i), shading
+    sub = idx[equidistant_subset(v[idx], params.spacing)]
+    scene = Scene([Mesh(v, topology.faces, albedo=np.zeros_like(v))], threads=1) if params.shadows else None
+    try:
+        G = light_transport(v[sub], n[sub], positions, scene)
+        rho = albedo.rgb[sub].astype(np.float64)
+        amb_col = samples.ao[sub].astype(np.float64) if params.ambient else None
+        x, amb, res = solve_lights(G.astype(np.float64), rho, samples.rgb[sub], amb_col, params)
+        on = np.nonzero(x.max(1) > 0)[0]
+        if on.size:
+            shading[idx] = light_transport(v[idx], n[idx], positions[on], scene) @ x[on]
+        shading[idx] += samples.ao[idx, None] * amb[None]
+    finally:
+        if scene is not None:
+            scene.close()
+    return Lights(positions=positions, intensity=x, ambient=amb, centre=centre, valid=True, residual=round(res, 6),
+                  points=int(sub.size), active=int(on.size), frame=i), shading
+
+
+class SmoothParams(TaskParams):
+    frame: int = Field(ge=0)
+    fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate")
+    sigma_s: float = Field(default=0.06, gt=0, description="Gaussian std. dev. of the temporal filter [s] (1.5 frames at 25 fps)")
+    min_share: float = Field(default=0.01, ge=0, lt=1, description=(
+        "after filtering, drop lights below this share of the luminous intensity (neighbouring frames put a light on "
+        "neighbouring candidates) and scale the rest to keep the total"))
+
+
+def rebin(src: Lights, dst_dirs: np.ndarray) -> np.ndarray:
+    """src's intensities (L, 3) moved onto the nearest of the directions dst_dirs (L', 3)."""
+    out = np.zeros((len(dst_dirs), 3), np.float64)
+    on = np.nonzero(src.intensity.max(1) > 0)[0]
+    if on.size:
+        j = np.argmax(src.directions()[on] @ dst_dirs.T, axis=1)
+        np.add.at(out, j, src.intensity[on])
+    return out
+
+
+@task(version=1)
+def smooth_lights(window: list[Lights], params: SmoothParams, previous: Lights | None = None) -> Lights:
+    """Temporal filtering of the light intensities (§5.3): the Gaussian-weighted mean of the
+    valid frames in `window` (frames around params.frame, itself included), each one's lights
+    moved onto this frame's candidates by direction (the hemisphere follows the camera and the
+    body). A frame with no valid frame in its window takes `previous` (the smoothed lights of
+    the frame before), and is marked valid = False."""
+    me = [w for w in window if w.frame == params.frame]
+    if len(me) != 1:
+        raise InputError(f"smooth_lights: the window must hold frame {params.frame} once, got frames {[w.frame for w in window]}")
+    me = me[0]
+    dirs = me.directions()
+    valid = [w for w in window if w.valid]
+    if not valid:
+        if previous is None:
+            return me
+        return Lights(positions=me.positions, intensity=rebin(previous, dirs).astype(np.float32), ambient=previous.ambient,
+                      centre=me.centre, valid=False, residual=0.0, points=me.points, active=previous.active, frame=me.frame)
+    sigma = params.sigma_s * params.fps  # [frames]
+    wts = np.array([np.exp(-0.5 * ((w.frame - params.frame) / sigma) ** 2) for w in valid])
+    wts /= wts.sum()
+    inten = sum(wt * rebin(w, dirs) for wt, w in zip(wts, valid))
+    amb = sum(wt * w.ambient.astype(np.float64) for wt, w in zip(wts, valid))
+    lum = inten @ LUMA.astype(np.float64)
+    if lum.sum() > 0:
+        total = inten.sum(0)
+        inten[lum < params.min_share * lum.sum()] = 0.0
+        inten *= total / np.maximum(inten.sum(0), 1e-12)
+    inten = np.round(inten, 5).astype(np.float32)
+    return Lights(positions=me.positions, intensity=inten, ambient=np.round(amb, 6).astype(np.float32), centre=me.centre,
+                  valid=me.valid, residual=me.residual, points=me.points, active=int((inten.max(1) > 0).sum()), frame=me.frame)
+
+
+def dominant_direction(lights: Lights, cone_deg: float = 25.0) -> np.ndarray:
+    """(3,) unit direction from the centre toward the strongest light: the intensity-weighted
+    mean direction of the active candidates within `cone_deg` of the brightest (a light the
+    solver split between neighbouring candidates counts as one). Zero vector when dark."""
+    lum = lights.intensity @ LUMA
+    if lum.max() <= 0:
+        return np.zeros(3, np.float32)
+    d = lights.directions()
+    k = int(np.argmax(lum))
+    near = (d @ d[k] > np.cos(np.radians(cone_deg))) & (lum > 0)
+    m = (d[near] * lum[near, None]).sum(0)
+    return (m / np.linalg.norm(m)).astype(np.float32)

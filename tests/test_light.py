@@ -1,0 +1,288 @@
+"""Albedo and lights (thesis ch. 5) on small scenes built here: a two-coloured sphere turning
+under known point lights, rendered by our renderer, then sampled, clustered and relit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.errors import InputError
+from tasks.camera import Camera
+from tasks.light.albedo import AlbedoParams, estimate_albedo, grow_labels
+from tasks.light.illum import (
+    LightParams,
+    Lights,
+    SmoothParams,
+    dominant_direction,
+    estimate_lights,
+    golden_hemisphere,
+    smooth_lights,
+)
+from tasks.light.relight import RelightParams, relight_frame, true_dominant
+from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
+from tasks.metrics import hsv_errors, light_direction_error_deg
+from tasks.render.color import linear_to_srgb
+from tasks.render.embree import Mesh, PointLight, RenderParams, View, render
+
+W, H = 200, 150
+RED, BLUE = (0.60, 0.12, 0.08), (0.08, 0.25, 0.60)
+
+
+def _camera(frames: int) -> Camera:
+    from tasks.synth.recipes import look_at
+
+    R, t = look_at(np.array([0.0, -3.0, 1.0]), np.array([0.0, 0.0, 1.0]))
+    f = (W / 2) / np.tan(np.radians(20))
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    return Camera(K=np.repeat(K[None], frames, 0), R=np.repeat(R[None], frames, 0), t=np.repeat(t[None], frames, 0), width=W, height=H)
+
+
+LIGHTS = [PointLight(np.array([-2.0, -2.2, 2.4]), np.array([22.0, 20.0, 18.0])),
+          PointLight(np.array([2.2, -1.2, 0.8]), np.array([2.0, 2.5, 3.5]))]
+AMBIENT = 0.05
+
+
+class Scene:
+    """A sphere of radius 0.3 m at (0, 0, 1), red on one half and blue on the other, turning
+    a full circle about the vertical over `frames` frames."""
+
+    def __init__(self, frames: int = 8, lights: list[PointLight] = LIGHTS):
+        import trimesh
+
+        sph = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+        self.faces = sph.faces.astype(np.int32)
+        self.albedo = np.where((sph.vertices[:, 0] > 0)[:, None], RED, BLUE).astype(np.float32)
+        self.camera = _camera(frames)
+        self.frames, self.masks, self.bodies = [], [], []
+        for i in range(frames):
+            a = 2 * np.pi * i / frames
+            Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+            v = (sph.vertices @ Rz.T + [0, 0, 1.0]).astype(np.float32)
+            n = (sph.vertex_normals @ Rz.T).astype(np.float32)
+            view = View(self.camera.K[i], self.camera.R[i], self.camera.t[i], W, H)
+            res = render([Mesh(v, self.faces, normals=n, albedo=self.albedo)], lights, view,
+                         RenderParams(spp=4, ambient=(AMBIENT,) * 3, seed=i))
+            self.frames.append(res.rgb)
+            self.masks.append(res.alpha >= 0.5)
+            self.bodies.append(PosedSurface(v, n))
+        self.topology = MeshTopology(self.faces)
+
+    def samples(self, i: int, **kw) -> ColorSamples:
+        return sample_colors(self.frames[i], self.masks[i], self.bodies[i], self.topology, self.camera, SampleParams(frame=i, **kw))
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return Scene()
+
+
+@pytest.fixture(scope="module")
+def samples(scene) -> list[ColorSamples]:
+    return [scene.samples(i) for i in range(len(scene.frames))]
+
+
+def test_golden_hemisphere_covers_the_cap_evenly():
+    pole = np.array([0.3, -1.0, 0.2])
+    d = golden_hemisphere(400, pole)
+    assert d.shape == (400, 3) and np.allclose(np.linalg.norm(d, axis=1), 1)
+    cos = d @ (pole / np.linalg.norm(pole))
+    assert cos.min() >= -1e-9 and cos.max() > 0.99  # the hemisphere about the pole, up to the rim
+    near = np.sort(np.linalg.norm(d[:, None] - d[None], axis=2), axis=1)[:, 1]
+    assert near.max() < 2.0 * near.mean() and near.min() > 0.5 * near.mean()  # equidistant: no clumps, no holes
+    cap = golden_hemisphere(100, pole, cap_deg=30)
+    assert (cap @ (pole / np.linalg.norm(pole)) >= np.cos(np.radians(30)) - 1e-9).all()
+
+
+def test_samples_are_the_visible_front_and_match_the_render(scene, samples):
+    s = samples[0]
+    cam_dir = -scene.camera.R[0].T @ scene.camera.t[0] - scene.bodies[0].vertices
+    facing = np.einsum("ij,ij->i", scene.bodies[0].normals, cam_dir) > 0
+    assert s.valid.any() and not s.valid[~facing].any()  # no vertex of the far side
+    assert (s.cos_view[s.valid] > np.sin(np.radians(10))).all()  # alpha_min: no grazing samples
+    assert 0.3 < s.valid.mean() < 0.5
+    # the sampled colour is albedo times the shading the renderer gave it (compare red channel of red vertices)
+    from tasks.light.illum import light_transport
+
+    idx = np.nonzero(s.valid)[0]
+    b = scene.bodies[0]
+    shade = light_transport(b.vertices[idx], b.normals[idx], np.stack([li.position for li in LIGHTS]).astype(np.float32), None)
+    pred = scene.albedo[idx] * (shade @ np.stack([li.intensity for li in LIGHTS]) + AMBIENT * s.ao[idx, None])
+    ratio = s.rgb[idx].sum(1) / pred.sum(1)
+    assert abs(np.median(ratio) - 1) < 0.03
+    assert 0 < s.ao.min() and s.ao.max() <= 1
+
+
+def test_samples_respect_the_mask_and_occlusion(scene):
+    half = scene.masks[0].copy()
+    half[:, : W // 2] = False  # the actor's mask covers only the right half of the image
+    s = sample_colors(scene.frames[0], half, scene.bodies[0], scene.topology, scene.camera, SampleParams(frame=0))
+    uv, _ = scene.camera.project(scene.bodies[0].vertices, 0)
+    assert s.valid.any() and (uv[s.valid, 0] > W // 2 - 1).all()
+    # a second sphere in front of the first hides its middle from the camera
+    import trimesh
+
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.12)
+    v = np.concatenate([scene.bodies[0].vertices, (ball.vertices + [0, -0.6, 1.0]).astype(np.float32)])
+    n = np.concatenate([scene.bodies[0].normals, ball.vertex_normals.astype(np.float32)])
+    f = np.concatenate([scene.faces, ball.faces + len(scene.bodies[0].vertices)]).astype(np.int32)
+    both = sample_colors(scene.frames[0], np.ones((H, W), bool), PosedSurface(v, n), MeshTopology(f), scene.camera,
+                         SampleParams(frame=0, inside_mask=False))
+    centre_front = np.argmin(np.linalg.norm(scene.bodies[0].vertices - [0, -0.3, 1.0], axis=1))
+    assert not both.valid[centre_front] and s.valid.sum() > 0
+
+
+def test_bad_inputs_are_named(scene):
+    with pytest.raises(InputError, match="uint8"):
+        sample_colors(scene.frames[0].astype(np.float32), scene.masks[0], scene.bodies[0], scene.topology, scene.camera, SampleParams(frame=0))
+    with pytest.raises(InputError, match="mask must be"):
+        sample_colors(scene.frames[0], scene.masks[0][:10], scene.bodies[0], scene.topology, scene.camera, SampleParams(frame=0))
+    with pytest.raises(InputError, match="faces must be"):
+        sample_colors(scene.frames[0], scene.masks[0], scene.bodies[0], MeshTopology(scene.faces + 10_000), scene.camera, SampleParams(frame=0))
+
+
+def _albedo_errors(albedo, truth):
+    est = np.clip(albedo.rgb / max(1.0, float(albedo.rgb.max())), 0, 1)
+    return hsv_errors(linear_to_srgb(est), linear_to_srgb(truth))
+
+
+def test_statistical_albedo_recovers_the_two_materials(scene, samples):
+    a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    e = _albedo_errors(a, scene.albedo)
+    assert e["hue_err"] < 0.02 and e["sat_err"] < 0.08, e
+    assert a.seen.mean() > 0.8  # the sphere turned: most of it was seen
+    assert len(a.centres) <= 20 * 3
+    again = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    assert np.array_equal(a.rgb, again.rgb) and np.array_equal(a.label, again.label)  # seeded: identical bytes
+
+
+def test_refinement_divides_out_the_shading(scene, samples):
+    a0 = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    shading = [estimate_lights(s, a0, b, scene.topology, scene.camera, LightParams(frame=s.frame))[1]
+               for s, b in zip(samples, scene.bodies)]
+    a1 = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading)
+    e0, e1 = _albedo_errors(a0, scene.albedo), _albedo_errors(a1, scene.albedo)
+    assert e1["val_err_scaled"] < e0["val_err_scaled"], (e0, e1)
+    assert e1["hue_err"] < 0.02 and e1["sat_err"] < 0.08, e1
+    with pytest.raises(InputError, match="shading must be one"):
+        estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading[:2])
+
+
+def test_albedo_without_samples_names_the_frames(scene, samples):
+    empty = [ColorSamples(rgb=s.rgb, valid=np.zeros_like(s.valid), ao=s.ao, cos_view=s.cos_view, frame=s.frame) for s in samples[:3]]
+    with pytest.raises(InputError, match=r"frames used: 0-2"):
+        estimate_albedo(empty, scene.topology, scene.bodies[0], AlbedoParams())
+
+
+def test_hole_filling_grows_from_the_nearest_neighbour():
+    # a strip of 6 vertices along x: 0 and 5 labelled, the rest grows inward from the nearer end
+    x = np.array([0.0, 1.0, 2.0, 3.1, 4.0, 5.0])
+    v = np.stack([np.r_[x, x], np.r_[np.zeros(6), np.ones(6)], np.zeros(12)], 1)
+    faces = np.array([[i, i + 1, i + 6] for i in range(5)] + [[i + 1, i + 7, i + 6] for i in range(5)])
+    label = -np.ones(12, int)
+    label[[0, 6]], label[[5, 11]] = 1, 2
+    out = grow_labels(label, v, faces)
+    assert (out >= 0).all() and out[1] == 1 and out[4] == 2
+    # a separate shell no labelled vertex reaches takes the nearest labelled vertex in space
+    v2 = np.concatenate([v, [[5.5, 0, 0], [5.5, 1, 0], [6.5, 0, 0]]])
+    f2 = np.concatenate([faces, [[12, 13, 14]]])
+    out2 = grow_labels(np.r_[label, -1, -1, -1], v2, f2)
+    assert (out2[12:] == 2).all()
+
+
+def test_lights_recover_the_key_light_and_relight_the_sphere(scene, samples):
+    a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    errs = []
+    for s, b in zip(samples, scene.bodies):
+        L, shading = estimate_lights(s, a, b, scene.topology, scene.camera, LightParams(frame=s.frame))
+        assert L.valid and 1 <= L.active <= 12 and shading.shape == (len(b.vertices), 3)
+        assert (shading[~s.valid] == 0).all() and (shading[s.valid].max(1) > 0).all()
+        truth = true_dominant(np.stack([li.position for li in LIGHTS]), np.stack([li.intensity for li in LIGHTS]), L.centre)
+        errs.append(float(light_direction_error_deg(dominant_direction(L), truth)))
+    assert np.median(errs) < 15, errs
+    # the body re-rendered under the recovered lights, with the refined albedo, matches the frame
+    shading = [estimate_lights(s, a, b, scene.topology, scene.camera, LightParams(frame=s.frame))[1] for s, b in zip(samples, scene.bodies)]
+    a1 = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading)
+    L2, _ = estimate_lights(samples[2], a1, scene.bodies[2], scene.topology, scene.camera, LightParams(frame=2))
+    r = relight_frame(scene.frames[2], scene.masks[2], scene.bodies[2], scene.topology, a1, L2, samples[2], scene.camera,
+                      RelightParams(frame=2, scale=1.0))
+    assert r.body.sum() > 500 and r.psnr > 32, r.psnr
+
+
+def _known_albedo(sc: Scene):
+    from tasks.light.albedo import Albedo
+
+    V = len(sc.albedo)
+    return Albedo(rgb=sc.albedo, hsv=sc.albedo, label=np.zeros(V, np.int16), seen=np.ones(V, bool), votes=np.ones(V, np.int32),
+                  centres=sc.albedo[:1], frames=[0], samples=V)
+
+
+def test_a_moving_light_is_followed():
+    # one light circling in front of the sphere: the recovered direction turns with it
+    frames = 6
+    az = np.radians(np.linspace(-60, 60, frames))
+    est, true = [], []
+    for i in range(frames):
+        p = np.array([2.5 * np.sin(az[i]), -2.5 * np.cos(az[i]), 1.8])
+        sc = Scene(frames=1, lights=[PointLight(p, np.array([20.0, 20.0, 20.0]))])
+        s = sc.samples(0)
+        # one still frame cannot separate albedo from shading (§5.4): light it with the known albedo
+        L, _ = estimate_lights(s, _known_albedo(sc), sc.bodies[0], sc.topology, sc.camera, LightParams(frame=0))
+        est.append(dominant_direction(L))
+        true.append((p - L.centre) / np.linalg.norm(p - L.centre))
+    err = light_direction_error_deg(np.array(est), np.array(true))
+    assert np.median(err) < 15, err
+    from tasks.light.relight import unwrap_azimuth
+
+    assert np.corrcoef(unwrap_azimuth(np.array(est)), unwrap_azimuth(np.array(true)))[0, 1] > 0.9
+
+
+def _lights(frame: int, valid: bool = True, scale: float = 1.0) -> Lights:
+    pos = np.array([[3.0, 0, 1], [0, -3.0, 1], [0, 0, 4.0]], np.float32)
+    inten = np.array([[scale, scale, scale], [0, 0, 0], [0, 0, 0]], np.float32) if valid else np.zeros((3, 3), np.float32)
+    return Lights(positions=pos, intensity=inten, ambient=np.full(3, 0.1 * scale, np.float32), centre=np.array([0, 0, 1.0], np.float32),
+                  valid=valid, residual=0.0, points=10, active=int(valid), frame=frame)
+
+
+def test_smoothing_averages_valid_neighbours_and_borrows_when_blind():
+    same = smooth_lights([_lights(f) for f in range(5)], SmoothParams(frame=2))
+    assert np.allclose(same.intensity, _lights(2).intensity) and same.valid
+    flicker = smooth_lights([_lights(0, scale=1.0), _lights(1, scale=3.0), _lights(2, scale=1.0)], SmoothParams(frame=1))
+    assert 1.0 < flicker.intensity[0, 0] < 3.0  # the spike is damped
+    blind = smooth_lights([_lights(0, valid=False), _lights(1), _lights(2)], SmoothParams(frame=0))
+    assert not blind.valid and blind.intensity[0, 0] > 0  # no samples itself: its neighbours' lights, flagged
+    prev = _lights(9, scale=2.0)
+    dark = smooth_lights([_lights(10, valid=False)], SmoothParams(frame=10), previous=prev)
+    assert not dark.valid and np.allclose(dark.intensity[0], 2.0)  # nothing valid near: the previous frame's lights
+    with pytest.raises(InputError, match="must hold frame 4"):
+        smooth_lights([_lights(0)], SmoothParams(frame=4))
+
+
+def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_only_what_changed(tmp_path):
+    from flows.pipeline import augment, evaluate
+    from flows.run import Runner
+    from schemas.sequence import LightSpec
+    from store import Store
+    from tests.test_synth import tiny
+
+    import dataclasses
+
+    base = tiny(tmp_path, width=160, height=96)
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth")}))
+    st = Store(tmp_path / "st")
+    with Runner(st, scheduler="sync") as r:
+        ctx, summary = augment(seq, st, r, out_dir=tmp_path / "out")
+    assert "light" in summary["stages"] and "body" in summary["stopped"]  # no initial pose: no fitted body, truth lights anyway
+    d = tmp_path / "out" / "light"
+    assert all((d / f).stat().st_size > 0 for f in ("albedo.ply", "albedo.png", "lights.json", "light_sheet.png"))
+    with Runner(st, scheduler="sync") as r:
+        m = evaluate(seq, st, r, stage="light")
+    for k in ("hue_err", "sat_err", "val_err_scaled", "light_dir_err_deg_median", "relit_psnr_db", "s_per_frame"):
+        assert k in m and np.isfinite(m[k]), k
+    assert m["geometry_truth"] and m["frames"] == 4 and m["frames_without_samples"] == 0
+    # a thesis-only run (no refinement) reuses every colour sample and the first albedo
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", refine=0)}))
+    with Runner(st, scheduler="sync") as r:
+        ctx2, again = augment(seq, st, r, out_dir=None)
+    ran = set(ctx2.result.ran)
+    assert ran and not any("/samples/" in n or n.endswith("albedo/0") or "/raw/0/" in n for n in ran)
+    assert any(n.startswith("light/lights/") for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
