@@ -128,7 +128,7 @@ class LightSpec(_Model):
     from the body fit's)."""
 
     geometry: Literal["fitted", "truth"] = "fitted"
-    refine: int = Field(default=1, ge=0, le=4, description=(
+    refine: int = Field(default=3, ge=0, le=6, description=(
         "rounds of albedo refinement: the samples divided by their shading under the lights just recovered, "
         "clustered again, the lights re-estimated (0: the thesis' single pass)"))
 

@@ -139,7 +139,8 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     alb: Albedo = ctx.read(o["albedo"], Albedo)
     faces = ctx.read(o["topology"])["faces"]
     first: PosedSurface = ctx.read(o["bodies"][o["frames"][0]], PosedSurface)
-    display = np.clip(alb.rgb / max(1.0, float(np.percentile(alb.rgb.max(1), 99))), 0, 1)
+    # the albedo's scale is free (the lights carry it): show it with the 95th percentile of V at 0.9
+    display = np.clip(alb.rgb * (0.9 / max(float(np.percentile(alb.rgb.max(1), 95)), 1e-6)), 0, 1)
     colours = np.concatenate([linear_to_srgb8(display), np.full((len(display), 1), 255, np.uint8)], 1)
     trimesh.Trimesh(first.vertices, faces, vertex_colors=colours, process=False).export(d / "albedo.ply")
     views = albedo_views(first.vertices, faces, display)
@@ -218,7 +219,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     if synth is None:
         return out
     truth_rgb = ctx.read(synth["clothing"])["albedo"]
-    est = np.clip(alb.rgb / max(1.0, float(np.percentile(alb.rgb.max(1), 99))), 0, 1)
+    est = np.clip(alb.rgb, 0, 1)  # raw: at the brightness the frames show it (val_err_scaled fits the scale)
     errs = hsv_errors(linear_to_srgb(est), linear_to_srgb(truth_rgb))
     seen = alb.seen
     errs_seen = hsv_errors(linear_to_srgb(est[seen]), linear_to_srgb(truth_rgb[seen])) if seen.any() else errs

@@ -1,8 +1,10 @@
 """Per-frame scene illumination from the posed body, its albedo and the frame (thesis §5.3).
 
-Candidate lights: L = 400 point lights on a hemisphere about the body's centre, oriented
+Candidate lights: L = 400 point lights on a spherical cap about the body's centre, oriented
 toward the camera, placed equidistantly by a golden spiral [SP06] at `radius` (a room-scale
-distance; the thesis gives none). Where the world has a floor, candidates below it are
+distance; the thesis gives none). The thesis' cap is a hemisphere; ours reaches 150° from the
+camera direction by default, so that lights behind the actor (which still light its rim)
+are found (see LightParams.cap_deg). Where the world has a floor, candidates below it are
 dropped (no light shines from inside the floor).
 
 The linear system (Eq. 5.2) per colour channel c: for an equidistant subset of the frame's
@@ -74,7 +76,10 @@ class LightParams(TaskParams):
     frame: int = Field(ge=0)
     count: int = Field(default=400, ge=1, description="thesis §5.3: L candidate lights on the hemisphere")
     radius: float = Field(default=3.0, gt=0, description="distance of the candidates from the body's centre [m]")
-    cap_deg: float = Field(default=90.0, gt=0, le=180, description="half-angle of the cap of candidates about the camera direction (90: the thesis' hemisphere)")
+    cap_deg: float = Field(default=150.0, gt=0, le=180, description=(
+        "half-angle of the cap of candidates about the camera direction. The thesis uses a hemisphere (90); a light "
+        "behind the actor still lights its rim, shoulders and head, and dynamic_light's light circling behind the actor "
+        "is found within 4.8 deg (median, mean 6.4) with 150 against 10.7 deg (mean 30) with 90, from the true albedo"))
     floor: bool = Field(default=False, description="the world has a floor at z = 0: drop candidates below it")
     spacing: float = Field(default=0.03, gt=0, description="one surface point per cube of this side [m] (the equidistant subset)")
     shadows: bool = Field(default=True, description="shadow rays against the body in A")
@@ -215,9 +220,10 @@ class SmoothParams(TaskParams):
     frame: int = Field(ge=0)
     fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate")
     sigma_s: float = Field(default=0.06, gt=0, description="Gaussian std. dev. of the temporal filter [s] (1.5 frames at 25 fps)")
-    min_share: float = Field(default=0.01, ge=0, lt=1, description=(
+    min_share: float = Field(default=0.005, ge=0, lt=1, description=(
         "after filtering, drop lights below this share of the luminous intensity (neighbouring frames put a light on "
-        "neighbouring candidates) and scale the rest to keep the total"))
+        "neighbouring candidates); the rest keep theirs (rescaling them would move a weak front light's energy into a "
+        "strong back light)"))
 
 
 def rebin(src: Lights, dst_dirs: np.ndarray) -> np.ndarray:
@@ -255,9 +261,7 @@ def smooth_lights(window: list[Lights], params: SmoothParams, previous: Lights |
     amb = sum(wt * w.ambient.astype(np.float64) for wt, w in zip(wts, valid))
     lum = inten @ LUMA.astype(np.float64)
     if lum.sum() > 0:
-        total = inten.sum(0)
         inten[lum < params.min_share * lum.sum()] = 0.0
-        inten *= total / np.maximum(inten.sum(0), 1e-12)
     inten = np.round(inten, 5).astype(np.float32)
     return Lights(positions=me.positions, intensity=inten, ambient=np.round(amb, 6).astype(np.float32), centre=me.centre,
                   valid=me.valid, residual=me.residual, points=me.points, active=int((inten.max(1) > 0).sum()), frame=me.frame)

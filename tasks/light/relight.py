@@ -77,7 +77,8 @@ def relight_frame(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topol
 
 def light_map(lights: Lights, R: np.ndarray, size: int = 160, truth: np.ndarray | None = None) -> np.ndarray:
     """(size, size, 3) uint8: the candidate hemisphere as the camera sees it (orthographic),
-    each active light a dot in its colour, sized by intensity; grey dots are the candidates;
+    each active light a dot in its colour, sized by intensity (a ring when it lies behind
+    the body's centre, seen from the camera); grey dots are the candidates;
     `truth` (K, 3) directions are drawn as white rings."""
     img = np.full((size, size, 3), 20, np.uint8)
     c, rad = size / 2, size / 2 - 6
@@ -95,7 +96,8 @@ def light_map(lights: Lights, R: np.ndarray, size: int = 160, truth: np.ndarray 
                 continue
             col = lights.intensity[j] / max(float(lights.intensity[j].max()), 1e-12)
             r = 2 + int(round(8 * np.sqrt(lum[j] / lum.max())))
-            cv2.circle(img, px(dirs[j]), r, tuple(int(v) for v in linear_to_srgb8(col)), -1, cv2.LINE_AA)
+            behind = (R @ dirs[j])[2] > 0  # farther from the camera than the body: a ring
+            cv2.circle(img, px(dirs[j]), r, tuple(int(v) for v in linear_to_srgb8(col)), 2 if behind else -1, cv2.LINE_AA)
     for d in ([] if truth is None else truth):
         cv2.circle(img, px(np.asarray(d, np.float64) / np.linalg.norm(d)), 11, (255, 255, 255), 1, cv2.LINE_AA)
     return img

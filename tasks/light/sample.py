@@ -7,7 +7,8 @@ depth, without rasterising), does its normal face the camera by more than alpha_
 background), does it project inside the image and inside the actor's segmentation mask
 (beyond the thesis: a fitted body that overhangs the actor would otherwise sample the
 background). Its colour is the frame's bilinearly interpolated *linear* RGB at its
-projection. Every vertex also gets its ambient-occlusion ratio [PG04] in this frame:
+projection, unless a channel is near white (the sensor clipped it: under dynamic_light's
+bright back light the rim of the body saturates). Every vertex also gets its ambient-occlusion ratio [PG04] in this frame:
 hemisphere rays against the body (and the floor, where the world has one).
 """
 
@@ -70,6 +71,8 @@ class SampleParams(TaskParams):
     mask_erode_px: int = Field(default=2, ge=0, description="erosion of the actor's mask at 1080p, scaled with the frame height [px]")
     ao: AOParams = Field(default=AOParams(rays=32, max_dist=0.4), description="ambient occlusion: cosine-weighted rays, occluders within max_dist [m]")
     floor: bool = Field(default=False, description="the world has a floor at z = 0 (it occludes ambient light too)")
+    saturated: float = Field(default=0.95, gt=0, le=1, description=(
+        "drop samples with a linear channel at or above this (sRGB ~250 of 255): a clipped pixel's colour is not the surface's"))
 
 
 def check_surface(surface: PosedSurface, faces: np.ndarray, what: str = "body") -> None:
@@ -162,7 +165,11 @@ def sample_colors(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topol
         valid[cand] = m[px[:, 1], px[:, 0]] > 0
     rgb = np.zeros((len(v), 3), np.float32)
     if valid.any():
-        rgb[valid] = bilinear_linear(frame, uv[valid])
+        cand = np.nonzero(valid)[0]
+        rgb[cand] = bilinear_linear(frame, uv[cand])
+        clipped = rgb[cand].max(1) >= params.saturated  # the sensor clipped: the true colour is unknown
+        valid[cand[clipped]] = False
+        rgb[cand[clipped]] = 0.0
     occluders = [Mesh(v, topology.faces, albedo=np.zeros_like(v))] + ([floor_mesh(v)] if params.floor else [])
     ao = ambient_occlusion(v, n, occluders, params.ao.model_copy(update={"seed": params.ao.seed + i}))
     return ColorSamples(rgb=rgb, valid=valid, ao=ao, cos_view=cos_view, frame=i)
