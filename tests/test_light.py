@@ -296,3 +296,16 @@ def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_on
     ran = set(ctx2.result.ran)
     assert ran and not any("/samples/" in n or n.endswith("albedo/0") or "/raw/0/" in n for n in ran)
     assert any(n.startswith("light/lights/") for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
+
+
+def test_the_round_whose_lights_fit_best_is_kept(scene, samples):
+    from dataclasses import replace
+
+    from tasks.light.illum import ChooseParams, choose_albedo
+
+    a = estimate_albedo(samples[:2], scene.topology, scene.bodies[0], AlbedoParams())
+    b = replace(a, rgb=a.rgb * 0.5)
+    fits = [replace(_lights(0), residual=r) for r in (0.3, 0.2, 0.1, 0.15)]  # round 0: 0.25 mean, round 1: 0.125
+    assert choose_albedo([a, b], fits, ChooseParams(frames=2)) is b
+    with pytest.raises(InputError, match="need 4 lights, got 3"):
+        choose_albedo([a, b], fits[:3], ChooseParams(frames=2))

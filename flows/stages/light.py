@@ -17,7 +17,7 @@ from flows.stages import Context
 from flows.stages.body import floor_of
 from schemas.errors import InputError
 from tasks.light.albedo import Albedo, AlbedoParams, estimate_albedo
-from tasks.light.illum import LightParams, Lights, SmoothParams, estimate_lights, smooth_lights
+from tasks.light.illum import ChooseParams, LightParams, Lights, SmoothParams, choose_albedo, estimate_lights, smooth_lights
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
 
@@ -57,6 +57,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          params=SampleParams(frame=f, floor=floor), frame=f))
         samples[f] = Out(n.id)
     shading: list[Out] | None = None
+    albedos: list[Out] = []
+    fitted: list[Out] = []
     rounds = ctx.seq.spec.light.refine
     for r in range(rounds + 1):  # round 0: the thesis' statistical albedo; then refinements
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", estimate_albedo, STAGE,
@@ -70,6 +72,17 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                              params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
             raw[f] = Out(n.id, "lights")
         shading = [Out(raw[f].node, "shading") for f in indices]
+        albedos.append(Out(albedo.id))
+        fitted += [raw[f] for f in indices]
+    # the round whose lights fit best; lights solved with it again are the cached ones of that round
+    albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
+                          params=ChooseParams(frames=len(indices))))
+    raw = {}
+    for f in indices:
+        n = ctx.add(Node(f"light/{tag}raw/{f:06d}", estimate_lights, STAGE,
+                         inputs={"samples": samples[f], "albedo": Out(albedo.id), "body": bodies[f], "topology": topo, "camera": camera},
+                         params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
+        raw[f] = Out(n.id, "lights")
     fps = float(ing.get("fps") or 25.0)
     reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]
     lights: dict[int, Out] = {}
@@ -90,7 +103,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                                  "albedo": Out(albedo.id), "lights": lights[f], "samples": samples[f], "camera": camera},
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
-    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "raw": raw, "lights": lights,
+    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos, "raw": raw, "lights": lights,
             "relit": relit, "bodies": bodies, "topology": topo}
 
 
@@ -201,8 +214,10 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
     per_frame = [a + b for a, b in zip(_wall(ctx, [o["samples"][f] for f in frames]), _wall(ctx, [o["raw"][f] for f in frames]))]
     albedo_wall = _wall(ctx, [o["albedo"]])
+    chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
         "frames": len(frames),
+        "albedo_round": next((r for r, a in enumerate(o["rounds"]) if ctx.result.digests[a.node]["out"] == chosen), -1),
         "albedo_seen_frac": round(float(alb.seen.mean()), 5),
         "albedo_labels_used": int(len(np.unique(alb.label))),
         "samples_per_frame": round(alb.samples / max(1, len(frames)), 1),

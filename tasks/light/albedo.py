@@ -196,3 +196,4 @@ def _ranges(frames: list[int]) -> str:
         out.append(str(f[i]) if i == j else f"{f[i]}-{f[j]}")
         i = j + 1
     return ", ".join(out)
+

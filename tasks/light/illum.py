@@ -28,6 +28,7 @@ system re-solved on the rest, until none is below it, and at most `max_lights` s
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,7 @@ from tasks.light.albedo import Albedo
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, camera_centre, check_surface
 from tasks.render.embree import EPS, Mesh, Scene
 
+log = logging.getLogger(__name__)
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 #: luminance weights of linear RGB (Rec. 709)
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -279,3 +281,25 @@ def dominant_direction(lights: Lights, cone_deg: float = 25.0) -> np.ndarray:
     near = (d @ d[k] > np.cos(np.radians(cone_deg))) & (lum > 0)
     m = (d[near] * lum[near, None]).sum(0)
     return (m / np.linalg.norm(m)).astype(np.float32)
+
+
+class ChooseParams(TaskParams):
+    frames: int = Field(ge=1, description="frames per round in `lights`")
+
+
+@task(version=1)
+def choose_albedo(albedos: list[Albedo], lights: list[Lights], params: ChooseParams) -> Albedo:
+    """The albedo of the round whose lights fit the frames best: the lowest mean RMS residual
+    of its per-frame light solves (the earliest on a tie). `lights` holds the raw lights round
+    after round, `params.frames` per round. Alternating albedo and lights need not improve
+    every round (a misfitted body can send it astray), so the stage keeps the best round."""
+    n = params.frames
+    if len(lights) != len(albedos) * n:
+        raise InputError(f"choose_albedo: {len(albedos)} rounds of {n} frames need {len(albedos) * n} lights, got {len(lights)}")
+    means = []
+    for r in range(len(albedos)):
+        res = [w.residual for w in lights[r * n:(r + 1) * n] if w.valid]
+        means.append(float(np.mean(res)) if res else float("inf"))
+    best = int(np.argmin(means))
+    log.info("albedo: round %d of %d fits the frames best (mean residuals %s)", best, len(albedos), [round(m, 5) for m in means])
+    return albedos[best]
