@@ -59,6 +59,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     shading: list[Out] | None = None
     albedos: list[Out] = []
     fitted: list[Out] = []
+    rounds_raw: list[dict[int, Out]] = []
     rounds = ctx.seq.spec.light.refine
     for r in range(rounds + 1):  # round 0: the thesis' statistical albedo; then refinements
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", estimate_albedo, STAGE,
@@ -74,6 +75,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         shading = [Out(raw[f].node, "shading") for f in indices]
         albedos.append(Out(albedo.id))
         fitted += [raw[f] for f in indices]
+        rounds_raw.append(raw)
     # the round whose lights fit best; lights solved with it again are the cached ones of that round
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(indices))))
@@ -103,7 +105,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                                  "albedo": Out(albedo.id), "lights": lights[f], "samples": samples[f], "camera": camera},
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
-    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos, "raw": raw, "lights": lights,
+    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos, "rounds_raw": rounds_raw, "raw": raw, "lights": lights,
             "relit": relit, "bodies": bodies, "topology": topo}
 
 
@@ -192,12 +194,12 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
 
 
 def _wall(ctx: Context, refs: list[Out]) -> list[float]:
+    """Seconds each node took when it was computed (0 where its manifest is unknown)."""
     out = []
     for r in refs:
         key = ctx.result.keys.get(r.node)
         m = ctx.store.manifest(key) if key else None
-        if m is not None:
-            out.append(m.wall_s)
+        out.append(m.wall_s if m is not None else 0.0)
     return out
 
 
@@ -212,8 +214,9 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     lights = {f: ctx.read(o["lights"][f], Lights) for f in frames}
     raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
-    per_frame = [a + b for a, b in zip(_wall(ctx, [o["samples"][f] for f in frames]), _wall(ctx, [o["raw"][f] for f in frames]))]
-    albedo_wall = _wall(ctx, [o["albedo"]])
+    # a frame's work: its samples and its light solve in every round (the final solve is a cached one)
+    per_frame = np.sum([_wall(ctx, [o["samples"][f] for f in frames])] + [_wall(ctx, [r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
+    albedo_wall = [sum(_wall(ctx, o["rounds"]))]
     chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
         "frames": len(frames),
@@ -227,7 +230,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "residual_mean": round(float(np.mean([raw[f].residual for f in frames if raw[f].valid] or [0.0])), 6),
         "relit_psnr_db": round(float(np.mean(relit)), 3) if relit else 0.0,
         "relit_frames": len(relit),
-        "s_per_frame": round(float(np.mean(per_frame)), 4) if per_frame else 0.0,
+        "s_per_frame": round(float(np.mean(per_frame)), 4) if len(per_frame) else 0.0,
         "albedo_s": round(albedo_wall[0], 3) if albedo_wall else 0.0,
     }
     synth = ctx.outputs.get("synth")
