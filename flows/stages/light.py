@@ -47,6 +47,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     ing = ctx.outputs["ingest"]
     masks: dict[int, Out] = ctx.outputs["segment"]["masks"]
     indices = [f for f in ing["indices"] if f in bodies and f in masks]
+    if not indices:
+        return f"no frame of {ctx.seq.name!r} has both a posed body and a mask"
     camera: Out = ing["camera"]
     floor = floor_of(ctx)
     tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
@@ -105,8 +107,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                                  "albedo": Out(albedo.id), "lights": lights[f], "samples": samples[f], "camera": camera},
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
-    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos, "rounds_raw": rounds_raw, "raw": raw, "lights": lights,
-            "relit": relit, "bodies": bodies, "topology": topo}
+    return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos,
+            "rounds_raw": rounds_raw, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
 
 
 def build(ctx: Context) -> bool:
@@ -215,8 +217,8 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
     # a frame's work: its samples and its light solve in every round (the final solve is a cached one)
-    per_frame = np.sum([_wall(ctx, [o["samples"][f] for f in frames])] + [_wall(ctx, [r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
-    albedo_wall = [sum(_wall(ctx, o["rounds"]))]
+    per_frame = np.sum([_wall(ctx, [o["samples"][f] for f in frames])]
+                       + [_wall(ctx, [r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
     chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
         "frames": len(frames),
@@ -231,7 +233,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "relit_psnr_db": round(float(np.mean(relit)), 3) if relit else 0.0,
         "relit_frames": len(relit),
         "s_per_frame": round(float(np.mean(per_frame)), 4) if len(per_frame) else 0.0,
-        "albedo_s": round(albedo_wall[0], 3) if albedo_wall else 0.0,
+        "albedo_s": round(sum(_wall(ctx, o["rounds"])), 3),
     }
     synth = ctx.outputs.get("synth")
     if synth is None:
