@@ -76,7 +76,7 @@ class Lights:
 
 class LightParams(TaskParams):
     frame: int = Field(ge=0)
-    count: int = Field(default=400, ge=1, description="thesis §5.3: L candidate lights on the hemisphere")
+    count: int = Field(default=400, ge=1, description="thesis §5.3: L candidate lights on the cap")
     radius: float = Field(default=3.0, gt=0, description="distance of the candidates from the body's centre [m]")
     cap_deg: float = Field(default=150.0, gt=0, le=180, description=(
         "half-angle of the cap of candidates about the camera direction. The thesis uses a hemisphere (90); a light "
