@@ -309,3 +309,26 @@ def test_the_round_whose_lights_fit_best_is_kept(scene, samples):
     assert choose_albedo([a, b], fits, ChooseParams(frames=2)) is b
     with pytest.raises(InputError, match="need 4 lights, got 3"):
         choose_albedo([a, b], fits[:3], ChooseParams(frames=2))
+
+
+def test_frames_without_the_body_borrow_lights_and_are_flagged(tmp_path):
+    import dataclasses
+
+    import flows.registry as registry
+    from flows.pipeline import augment
+    from flows.run import Runner
+    from schemas.sequence import LightSpec
+    from store import Store
+    from tests.test_synth import tiny
+
+    # the actor walks out of the picture: frames 2-4 show no body
+    base = tiny(tmp_path, width=160, height=96, frames=5, walk_path=[(0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (9.0, 0.0)])
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", refine=0)}))
+    st = Store(tmp_path / "st")
+    with Runner(st, scheduler="sync") as r:
+        ctx, _ = augment(seq, st, r, out_dir=None)
+    assert registry.flags(ctx) == ["light: 3 frame(s) had no valid colour sample of the body and take their neighbours' lights: 2, 3, 4"]
+    o = ctx.outputs["light"]
+    seen, gone = ctx.read(o["lights"][1], Lights), ctx.read(o["lights"][4], Lights)
+    assert seen.valid and not gone.valid and gone.intensity.max() > 0  # the last frame with a body lends its lights
+    assert np.isclose(gone.intensity.sum(), ctx.read(o["lights"][3], Lights).intensity.sum(), rtol=1e-5)
