@@ -143,6 +143,7 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     (front and back; the truth below on synthetic sequences), lights.json (per frame: active
     lights, ambient), light_sheet.png (sampled frames: the frame beside the body re-rendered
     under its lights, the lights as the camera sees them inset)."""
+    import cv2
     import trimesh
 
     from tasks.ingest.contact import ContactSheetParams, contact_sheet
@@ -180,8 +181,6 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
         r: Relit = ctx.read(ref, Relit)
         L = ctx.read(o["lights"][f], Lights)
         h, w = r.image.shape[:2]
-        import cv2
-
         src = cv2.resize(ctx.read(ctx.outputs["ingest"]["frames"][f], np.ndarray), (w, h), interpolation=cv2.INTER_AREA)
         pair = np.concatenate([src, r.image], 1)
         m = light_map(L, cam["R"][f], size=min(h, w, max(64, h // 3)))

@@ -16,6 +16,7 @@ from tasks.camera import Camera
 from tasks.light.albedo import Albedo
 from tasks.light.illum import LUMA, Lights
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, check_surface
+from tasks.metrics import psnr
 from tasks.render.color import linear_to_srgb8
 from tasks.render.embree import Mesh, PointLight, RenderParams, View, render
 
@@ -64,14 +65,10 @@ def relight_frame(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topol
     small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
     actor = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
     region = (res.alpha >= 0.999) & actor
-    rgb = linear_to_srgb8(res.linear)
+    rgb = res.rgb
     a = res.alpha[..., None]
     image = np.clip(np.rint(rgb * a + small * (1 - a)), 0, 255).astype(np.uint8)
-    if region.any():
-        mse = float(((rgb[region].astype(np.float64) - small[region]) ** 2).mean())
-        value = float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
-    else:
-        value = 0.0
+    value = psnr(rgb, small, region) if region.any() else 0.0
     return Relit(image=image, body=region, psnr=round(min(value, 99.0), 4))
 
 
