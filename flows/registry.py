@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, body, ingest, light, markers, segment, synth
+from flows.stages import Context, body, cloth, ingest, light, markers, segment, synth
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,9 @@ STAGES: tuple[Stage, ...] = (
           body.build, body.export, body.metrics, body.flags),
     Stage("light", "albedo and lights from the posed body: colour samples, hue/SV k-means albedo, NNLS over 400 candidate lights, temporal filter",
           light.build, light.export, light.metrics, light.flags),
+    Stage("cloth", "garment on the body at rest, draped, simulated with newton VBD frame by frame (an edit at frame t "
+          "recomputes the simulation from t on), rendered under the recovered lights",
+          cloth.build, cloth.export, cloth.metrics, cloth.flags),
 )
 
 

@@ -17,6 +17,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from schemas.garment import ClothSpec
+
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
 
 #: Horizontal field of view assumed when a sequence gives no intrinsics (degrees).
@@ -147,6 +149,7 @@ class SequenceSpec(_Model):
     segment: SegmentSpec = SegmentSpec()
     body: BodySpec = BodySpec()
     light: LightSpec = LightSpec()
+    cloth: ClothSpec = ClothSpec()
     markers: MarkerSpec | None = Field(default=None, description="marker-suit pose estimation (`reclothe markers ...`)")
 
     @field_validator("edits")

@@ -1,0 +1,215 @@
+"""Cloth stage: the garment built on the body at rest -> draped and blended into frame 0's pose
+-> a chain of per-frame simulation nodes (a pose edit at frame t recomputes the chain from t
+on: a physical simulation depends on every frame before it) -> per-frame garment layers
+rendered under the recovered lights (parallel) -> a contact sheet of the layer over the frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flows.graph import FileInput, Node, Out, Resource
+from flows.media import write_png
+from flows.stages import Context
+from flows.stages.synth import BODY
+from store.hashing import file_digest
+from schemas.errors import InputError
+from tasks.cloth.garment import Garment, GarmentParams, TruthRigParams, make_garment, truth_rig
+from tasks.cloth.render import GarmentRenderParams, PreviewParams, TruthLightParams, layer_over, render_garment, truth_lights
+from tasks.cloth.sim import ClothState, DrapeParams, EngineConfig, SimParams, drape, load_cloth_engine, simulate_frame
+
+STAGE = "cloth"
+ENGINE = Resource(load_cloth_engine, EngineConfig(), packages=("newton", "warp-lang"))
+SHEET_FRAMES = 12
+
+
+def sources(ctx: Context, which: str) -> tuple[dict[int, Out], Out, dict[int, Out]] | str:
+    """(per-frame bodies, the rig, per-frame lights) of the `which` geometry, or why there are none."""
+    ing = ctx.outputs["ingest"]
+    if which == "truth":
+        synth = ctx.outputs.get("synth")
+        if synth is None:
+            raise InputError(f"sequence {ctx.seq.name!r}: cloth.geometry 'truth' needs a synthetic sequence")
+        p = synth["params"]
+        rig = ctx.add(Node("cloth/truth/rig", truth_rig, STAGE, params=TruthRigParams(shape=p.shape), resources={"body": BODY}))
+        lights = {}
+        for f in ing["indices"]:
+            n = ctx.add(Node(f"cloth/truth/lights/{f:06d}", truth_lights, STAGE, inputs={"plan": synth["plan"]},
+                             params=TruthLightParams(frame=f, ambient=p.ambient), frame=f))
+            lights[f] = Out(n.id)
+        return synth["bodies"], Out(rig.id), lights
+    body = ctx.outputs.get("body")
+    if body is None:
+        return f"the garment is simulated on the fitted body: {ctx.blocked.get('body', 'the body stage has not been built')}"
+    light = ctx.outputs.get("light")
+    if light is None:
+        return f"the garment is lit by the recovered lights: {ctx.blocked.get('light', 'the light stage has not been built')}"
+    return body["bodies"], body["rig"], light["lights"]
+
+
+def garment_node(ctx: Context, rig: Out, tag: str) -> Node:
+    spec = ctx.seq.spec.cloth.garment
+    files: dict[str, FileInput] = {}
+    if not spec.builtin:
+        path = ctx.seq.spec.resolve(spec.source, ctx.seq.base_dir)
+        if not path.is_file():
+            raise InputError(f"sequence {ctx.seq.name!r}: cloth.garment.source {spec.source!r} is neither a built-in "
+                             f"nor a file ({path} does not exist)")
+        files["source"] = FileInput(path=str(path), digest=file_digest(path))
+    return ctx.add(Node(f"cloth/{tag}garment", make_garment, STAGE, inputs={"rig": rig}, files=files,
+                        params=GarmentParams(spec=spec)))
+
+
+def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
+    src = sources(ctx, which)
+    if isinstance(src, str):
+        return src
+    bodies, rig, lights = src
+    ing = ctx.outputs["ingest"]
+    frames = [f for f in ing["indices"] if f in bodies and f in lights]
+    if not frames:
+        return f"no frame of {ctx.seq.name!r} has both a posed body and lights"
+    tag = "" if which == ctx.seq.spec.cloth.geometry else f"{which}/"
+    fps = float(ing.get("fps") or 25.0)
+    garment = garment_node(ctx, rig, tag)
+    g = Out(garment.id)
+    spec = ctx.seq.spec.cloth
+    first = frames[0]
+    d = ctx.add(Node(f"cloth/{tag}drape", drape, STAGE, inputs={"garment": g, "rig": rig, "first": bodies[first]},
+                     params=DrapeParams(sim=SimParams(frame=first, fps=fps), settle_frames=spec.settle_frames),
+                     resources={"engine": ENGINE}, frame=first))
+    states: dict[int, Out] = {first: Out(d.id)}
+    prev = first
+    for f in frames[1:]:
+        n = ctx.add(Node(f"cloth/{tag}sim/{f:06d}", simulate_frame, STAGE,
+                         inputs={"state": states[prev], "garment": g, "rig": rig, "before": bodies[prev], "after": bodies[f]},
+                         params=SimParams(frame=f, fps=fps), resources={"engine": ENGINE}, frame=f))
+        states[f] = Out(n.id)
+        prev = f
+    layers: dict[int, Out] = {}
+    camera = ing["camera"]
+    for k, f in enumerate(frames):
+        inputs = {"state": states[f], "garment": g, "body": bodies[f], "rig": rig, "lights": lights[f], "camera": camera}
+        if k:
+            inputs["previous"] = states[frames[k - 1]]
+        n = ctx.add(Node(f"cloth/{tag}layer/{f:06d}", render_garment, STAGE, inputs=inputs,
+                         params=GarmentRenderParams(frame=f), frame=f))
+        layers[f] = Out(n.id)
+    from tasks.ingest.contact import ContactSheetParams, contact_sheet, sample_frames
+
+    shown = sample_frames(frames, SHEET_FRAMES)
+    previews = []
+    for f in shown:
+        n = ctx.add(Node(f"cloth/{tag}preview/{f:06d}", layer_over, STAGE, inputs={"frame": ing["frames"][f], "layer": layers[f]},
+                         params=PreviewParams(frame=f), frame=f))
+        previews.append(Out(n.id))
+    sheet = ctx.add(Node(f"cloth/{tag}sheet", contact_sheet, STAGE, inputs={"frames": previews},
+                         params=ContactSheetParams(labels=tuple(shown))))
+    return {"geometry": which, "frames": frames, "garment": g, "rig": rig, "drape": Out(d.id), "states": states,
+            "layers": layers, "sheet": Out(sheet.id), "bodies": bodies}
+
+
+def build(ctx: Context) -> bool:
+    if "ingest" not in ctx.outputs:
+        return False
+    main = build_variant(ctx, ctx.seq.spec.cloth.geometry)
+    if isinstance(main, str):
+        ctx.blocked[STAGE] = (f"{main}; or, on a synthetic sequence, simulate on the true body and lights with "
+                              "`cloth: {geometry: truth}` in its spec")
+        return False
+    ctx.outputs[STAGE] = main
+    if ctx.evaluates(STAGE) and "synth" in ctx.outputs:  # both: separates reconstruction errors from simulation errors
+        other = "truth" if main["geometry"] == "fitted" else "fitted"
+        alt = build_variant(ctx, other)
+        if not isinstance(alt, str):
+            main["other"] = alt
+    return True
+
+
+def flags(ctx: Context) -> list[str]:
+    """Frames that failed a quality check (penetration, stretch, energy spike)."""
+    o = ctx.outputs[STAGE]
+    bad = []
+    for f, ref in sorted(o["states"].items()):
+        if ref.node in ctx.result.digests:
+            s: ClothState = ctx.read(ref, ClothState)
+            if s.flagged:
+                bad.append(f"{f} ({s.flagged})")
+    if not bad:
+        return []
+    shown = ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")
+    return [f"cloth: {len(bad)} frame(s) failed a quality check: {shown}"]
+
+
+def export(ctx: Context, out_dir: Path) -> list[Path]:
+    """out/SEQ/cloth/: garment.ply (the garment at rest on the body), garment_first.ply (draped
+    on frame 0's body), cloth_sheet.png (the garment layer over sampled frames), quality.json
+    (per frame: inside fraction, stretch, kinetic energy, flags)."""
+    import trimesh
+
+    o = ctx.outputs[STAGE]
+    d = out_dir / STAGE
+    d.mkdir(parents=True, exist_ok=True)
+    g: Garment = ctx.read(o["garment"], Garment)
+    colour = np.array([*np.clip(np.asarray(g.material.color) ** (1 / 2.2), 0, 1) * 255, 255], np.uint8)
+    trimesh.Trimesh(g.vertices, g.faces, vertex_colors=np.tile(colour, (len(g.vertices), 1)), process=False).export(d / "garment.ply")
+    s0: ClothState = ctx.read(o["drape"], ClothState)
+    trimesh.Trimesh(s0.positions, g.faces, process=False).export(d / "garment_first.ply")
+    quality = {}
+    for f, ref in sorted(o["states"].items()):
+        s: ClothState = ctx.read(ref, ClothState)
+        quality[str(f)] = {"inside_frac": s.inside_frac, "stretch_max": s.stretch_max, "stretch_p99": s.stretch_p99,
+                           "stretch_mean": s.stretch_mean,
+                           "kinetic_j": round(s.kinetic, 6), "flagged": s.flagged}
+    (d / "quality.json").write_text(json.dumps(quality, indent=1))
+    sheet = write_png(d / "cloth_sheet.png", ctx.read(o["sheet"], np.ndarray))
+    return [d / "garment.ply", d / "garment_first.ply", d / "quality.json", sheet]
+
+
+def _wall(ctx: Context, refs: list[Out]) -> list[float]:
+    out = []
+    for r in refs:
+        key = ctx.result.keys.get(r.node)
+        m = ctx.store.manifest(key) if key else None
+        out.append(m.wall_s if m is not None else 0.0)
+    return out
+
+
+def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
+    frames = o["frames"]
+    states = [ctx.read(o["states"][f], ClothState) for f in frames]
+    g: Garment = ctx.read(o["garment"], Garment)
+    sim_s = _wall(ctx, [o["states"][f] for f in frames[1:]])
+    render_s = _wall(ctx, [o["layers"][f] for f in frames])
+    inside = np.array([s.inside_frac for s in states])
+    stretch = np.array([s.stretch_max for s in states])
+    return {
+        "frames": len(frames),
+        "garment_vertices": int(len(g.vertices)),
+        "penetration_frac_max": round(float(inside.max()), 6),
+        "penetration_frac_mean": round(float(inside.mean()), 6),
+        "stretch_max": round(float(stretch.max()), 5),
+        "stretch_max_median": round(float(np.median(stretch)), 5),
+        "stretch_mean": round(float(np.mean([s.stretch_mean for s in states])), 5),
+        "stretch_p99_max": round(float(max(s.stretch_p99 for s in states)), 5),
+        "explosions": sum(1 for s in states if "spike" in s.flagged),
+        "flagged_frames": sum(1 for s in states if s.flagged),
+        "frames_over_1pct_inside": int((inside > 0.01).sum()),
+        "frames_over_15pct_stretch": int((stretch > 0.15).sum()),
+        "kinetic_max_j": round(float(max(s.kinetic for s in states)), 6),
+        "drape_s": round(sum(_wall(ctx, [o["drape"]])), 3),
+        "sim_s_per_frame": round(float(np.mean(sim_s)), 4) if sim_s else 0.0,
+        "render_s_per_frame": round(float(np.mean(render_s)), 4) if render_s else 0.0,
+    }
+
+
+def metrics(ctx: Context) -> dict[str, float] | None:
+    o = ctx.outputs[STAGE]
+    out: dict[str, Any] = {"geometry_truth": o["geometry"] == "truth", **variant_metrics(ctx, o)}
+    if "other" in o:
+        other = variant_metrics(ctx, o["other"])
+        out |= {f"{o['other']['geometry']}_geometry.{k}": v for k, v in other.items()}
+    return out

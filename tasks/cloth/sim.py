@@ -1,0 +1,447 @@
+"""Garment simulation on the moving body with newton's VBD cloth solver (on the CPU).
+
+The body is one triangle-mesh collision shape whose points *and velocities* are rewritten
+and whose BVH is refitted every substep (the body deforms every frame: skinning); the
+collision pipeline then finds cloth-body contacts, with friction against the mesh's own
+surface velocity, so the cloth is carried along instead of slipping. This is the mechanism
+newton supports for a deforming collider; kinematic body particles barely drag the cloth.
+
+One node per frame: the garment's state (positions, velocities) at the previous frame and the
+body at both frames in, the state at this frame out. Substep s of S sees the body linearly
+interpolated between the two frames and moving at their difference times the frame rate.
+
+The simulator (newton model, solver, collision pipeline) is a per-worker resource cached by
+garment and body topology: built once, then every node overwrites its whole state, so a node's
+result depends only on its inputs (checked bit for bit in the tests).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.body.rig import Poser, Rig
+from tasks.cloth.garment import Garment
+from tasks.cloth.query import closest_points
+
+log = logging.getLogger(__name__)
+
+
+class SimParams(TaskParams):
+    """Solver settings (one simulated frame)."""
+
+    frame: int = Field(default=0, description="the frame this node simulates (bookkeeping; in the key)")
+    fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate [1/s]")
+    substeps: int = Field(default=10, ge=1, le=100, description="solver steps per frame (FACTS: 5 let a tube slide off the body)")
+    iterations: int = Field(default=6, ge=1, le=100, description="VBD iterations per substep (each ~13 ms for 5,700 vertices on one core)")
+    contact_ke: float = Field(default=1.0e5, gt=0, description="cloth-body contact stiffness [N/m]")
+    contact_kd: float = Field(default=1.0e-2, ge=0, description="cloth-body contact damping")
+    contact_margin: float = Field(default=0.01, gt=0, description="contacts are gathered this far from the body [m]")
+    sag_limit: float | None = Field(default=0.02, ge=0, description=(
+        "directional strain limit against sag: no edge stays stretched beyond this fraction while the garment hangs "
+        "(None: off, VBD alone)"))
+    sag_band: float = Field(default=0.008, gt=0, description="height of the bands the top-down pass works through [m]")
+    tether_radius: float = Field(default=0.03, ge=0, description=(
+        "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
+        "it sat on the rest body, carried along by the skin; VBD's few iterations alone let a 1 cm garment sag off the "
+        "shoulders (0: off)"))
+    tether_loose: float = Field(default=1.5, ge=0, description="the radius grows by this much per metre the vertex stood off the skin at rest (a skirt swings)")
+    air_damping: float = Field(default=0.0, ge=0, description="velocity damping per second while draping (0: none)")
+    # quality thresholds
+    max_inside_frac: float = Field(default=0.01, ge=0, le=1, description="a frame with more garment vertices inside the body is flagged")
+    max_stretch: float = Field(default=0.15, ge=0, description="a frame whose longest edge is stretched more than this (fraction of rest) is flagged")
+    explode_stretch: float = Field(default=1.0, gt=0, description="edge stretch beyond which the simulation has exploded: it stops")
+    spike_ratio: float = Field(default=25.0, gt=1, description="a frame whose kinetic energy jumps by this factor over the previous frame's is flagged")
+    spike_floor: float = Field(default=0.02, ge=0, description="... when it also exceeds this many joules")
+    explode_speed: float = Field(default=20.0, gt=0, description="a garment vertex faster than this [m/s] means an explosion: it stops")
+
+
+@dataclass(frozen=True)
+class ClothState:
+    """The garment at one frame.
+
+    positions, velocities (N, 3) float32 [m], [m/s] world; frame: the frame index (-1: rest);
+    quality: inside_frac (garment vertices inside the body), stretch_max / stretch_mean /
+    stretch_p99 (edge length over rest, minus 1: the largest, the mean absolute, the 99th percentile), kinetic [J], kinetic_ratio (over the previous frame's),
+    flagged: which check failed ("" if none)."""
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    frame: int
+    inside_frac: float
+    stretch_max: float
+    stretch_mean: float
+    stretch_p99: float
+    kinetic: float
+    kinetic_ratio: float
+    flagged: str
+
+
+@dataclass(frozen=True)
+class PosedBody:
+    """The posed body of one frame as the cloth sees it (decodes the synthetic BodyFrame and the
+    fitted FittedBody alike): vertices (V, 3) float32 [m] world; root_translation (3,) float32
+    [m]; rotvecs (J, 3) float32 [rad] the major joints' rotations."""
+
+    vertices: np.ndarray
+    root_translation: np.ndarray
+    rotvecs: np.ndarray
+
+
+class SimulationExploded(InputError):
+    """The cloth blew up: the frame and the failing measure are in the message."""
+
+
+# --------------------------------------------------------------------------------------
+# the per-worker simulator
+class EngineConfig(TaskParams):
+    """The cloth simulator resource: which newton solver runs on which device."""
+
+    solver: str = Field(default="vbd", description="newton's VBD cloth solver")
+    device: str = Field(default="cpu")
+
+
+class _Sim:
+    """newton model + VBD solver + collision pipeline for one garment on one body topology."""
+
+    def __init__(self, garment: Garment, body_vertices: np.ndarray, body_faces: np.ndarray, params: SimParams, device: str):
+        import newton
+        import warp as wp
+
+        wp.config.quiet = True
+        m = garment.material
+        b = newton.ModelBuilder(up_axis=newton.Axis.Z)
+        b.add_cloth_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
+                         vertices=[wp.vec3(*p) for p in garment.vertices.astype(np.float64)],
+                         indices=garment.faces.ravel().tolist(), density=m.density,
+                         tri_ke=m.stretch_stiffness, tri_ka=m.stretch_stiffness, tri_kd=m.stretch_damping,
+                         edge_ke=m.bend_stiffness, edge_kd=m.bend_damping, particle_radius=m.thickness)
+        b.color()
+        self.body_mesh = newton.Mesh(np.asarray(body_vertices, np.float32), np.asarray(body_faces, np.int32).ravel(),
+                                     compute_inertia=False)
+        cfg = newton.ModelBuilder.ShapeConfig(ke=params.contact_ke, kd=params.contact_kd, mu=m.friction, density=0.0)
+        self.shape = b.add_shape_mesh(body=-1, mesh=self.body_mesh, cfg=cfg)
+        self.model = b.finalize(device=device)
+        self.model.soft_contact_ke = params.contact_ke
+        self.model.soft_contact_kd = params.contact_kd
+        self.model.soft_contact_mu = m.friction
+        self.solver = newton.solvers.SolverVBD(self.model, iterations=params.iterations)
+        self.pipeline = newton.CollisionPipeline(self.model, soft_contact_gap=params.contact_margin)
+        self.contacts = self.pipeline.contacts()
+        self.s0, self.s1 = self.model.state(), self.model.state()
+        self.control = self.model.control()
+        self.wmesh = self.body_mesh.mesh
+        self.device = device
+        # motion constraints: each garment vertex bound to its closest rest-body triangle
+        q = closest_points(body_vertices, body_faces, garment.vertices, radius=1.0)
+        if (q.face < 0).any():
+            raise InputError("garment vertices lie more than 1 m from the body")
+        self.tri = np.asarray(body_faces, np.int64)[q.face]
+        self.bary = _barycentric(np.asarray(body_vertices, np.float64)[self.tri], q.point)
+        self.offset = np.maximum(q.signed, 0.0)
+        self.radius = params.tether_radius + params.tether_loose * self.offset
+        self.body_faces = np.asarray(body_faces, np.int64)
+        self.tethers = params.tether_radius > 0
+        e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        self.dir_edges = np.concatenate([e, e[:, ::-1]]).astype(np.int64)
+        rest = garment.vertices.astype(np.float64)
+        rl = np.linalg.norm(rest[self.dir_edges[:, 0]] - rest[self.dir_edges[:, 1]], axis=1)
+        self.sag_limit = params.sag_limit
+        self.sag_band = params.sag_band
+        self.dir_cap = rl * (1.0 + (params.sag_limit or 0.0))
+
+    def hold_up(self, x: np.ndarray) -> np.ndarray:
+        """Directional strain limiting against gravity's sag: vertices taken from the highest
+        down, in bands of `sag_band`, each pulled back towards its (already final) higher
+        neighbours along every edge stretched beyond (1 + sag_limit) x rest. VBD's few
+        iterations per substep leave a hanging garment sagging by a bias that grows with
+        its length; one such top-down pass removes it, as follow-the-leader does for hair."""
+        if self.sag_limit is None:
+            return x
+        x = x.copy()
+        z = x[:, 2]
+        band = np.floor((z.max() - z) / self.sag_band).astype(np.int64)
+        a, b = self.dir_edges[:, 0], self.dir_edges[:, 1]
+        up = band[b] < band[a]  # b lies in a higher band than a
+        a, b, cap = a[up], b[up], self.dir_cap[up]
+        order = np.argsort(band[a], kind="stable")
+        a, b, cap = a[order], b[order], cap[order]
+        ba = band[a]
+        starts = np.flatnonzero(np.r_[True, ba[1:] != ba[:-1]])
+        ends = np.r_[starts[1:], len(a)]
+        for s0, s1 in zip(starts, ends):
+            ia, ib, c = a[s0:s1], b[s0:s1], cap[s0:s1]
+            d = x[ib] - x[ia]
+            L = np.linalg.norm(d, axis=1)
+            over = (L > c) & (d[:, 2] > 0.5 * L)  # stretched and mostly vertical: sag
+            if not over.any():
+                continue
+            ia, d, L, c = ia[over], d[over], L[over], c[over]
+            corr = d * ((L - c) / L)[:, None]
+            acc = np.zeros((len(x), 3))
+            cnt = np.zeros(len(x))
+            np.add.at(acc, ia, corr)
+            np.add.at(cnt, ia, 1.0)
+            m = cnt > 0
+            x[m] += acc[m] / cnt[m, None]
+        return x
+
+    def anchors(self, body: np.ndarray) -> np.ndarray:
+        """(N, 3) float64: where each garment vertex sits on the body `body` (V, 3) as it sat on
+        the rest body (same barycentric point, same offset along the skin's normal)."""
+        b = np.asarray(body, np.float64)
+        n = _vertex_normals(b, self.body_faces)
+        t = self.tri
+        p = np.einsum("nk,nkd->nd", self.bary, b[t])
+        nn = np.einsum("nk,nkd->nd", self.bary, n[t])
+        nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+        return p + self.offset[:, None] * nn
+
+    def tether(self, x: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+        """Vertices farther than their radius from their anchor pulled back onto that sphere."""
+        d = x - anchor
+        L = np.linalg.norm(d, axis=1)
+        over = L > self.radius
+        if not over.any():
+            return x
+        out = x.copy()
+        out[over] = anchor[over] + d[over] * (self.radius[over] / L[over])[:, None]
+        return out
+
+    def _set_body(self, verts: np.ndarray, vel: np.ndarray) -> None:
+        import warp as wp
+
+        self.wmesh.points.assign(wp.array(verts, dtype=wp.vec3, device=self.device))
+        self.wmesh.velocities.assign(wp.array(vel, dtype=wp.vec3, device=self.device))
+        self.wmesh.refit()
+
+    def _set_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        a = self.model.shape_collision_aabb_lower.numpy()
+        c = self.model.shape_collision_aabb_upper.numpy()
+        a[self.shape], c[self.shape] = lo, hi
+        self.model.shape_collision_aabb_lower.assign(a)
+        self.model.shape_collision_aabb_upper.assign(c)
+
+    def advance(self, x: np.ndarray, v: np.ndarray, body0: np.ndarray, body1: np.ndarray, duration: float,
+                substeps: int, damping: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
+        """Simulate `duration` [s] in `substeps` steps while the body goes from body0 to body1
+        (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and the largest
+        speed seen [m/s]."""
+        import warp as wp
+
+        self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
+        self.s0.particle_qd.assign(wp.array(np.asarray(v, np.float32), dtype=wp.vec3, device=self.device))
+        b0, b1 = np.asarray(body0, np.float32), np.asarray(body1, np.float32)
+        both = np.concatenate([b0, b1])
+        pad = 0.1
+        self._set_bounds(both.min(0) - pad, both.max(0) + pad)
+        dt = duration / substeps
+        vel = ((b1 - b0) / duration).astype(np.float32)
+        if self.tethers:  # anchors move with the skin; between frames they are interpolated like it
+            anc0, anc1 = self.anchors(b0), self.anchors(b1)
+        for s in range(1, substeps + 1):
+            a = np.float32(s / substeps)
+            self._set_body(b0 + a * (b1 - b0), vel)
+            self.pipeline.collide(self.s0, self.contacts)
+            self.s0.clear_forces()
+            self.solver.step(self.s0, self.s1, self.control, self.contacts, dt)
+            self.s0, self.s1 = self.s1, self.s0
+            if self.tethers or damping > 0 or self.sag_limit is not None:
+                q = self.s0.particle_q.numpy().astype(np.float64)
+                qd = self.s0.particle_qd.numpy().astype(np.float64)
+                q2 = self.hold_up(q)
+                q2 = self.tether(q2, anc0 + float(a) * (anc1 - anc0)) if self.tethers else q2
+                qd = (qd + (q2 - q) / dt) * max(0.0, 1.0 - damping * dt)
+                self.s0.particle_q.assign(q2.astype(np.float32))
+                self.s0.particle_qd.assign(qd.astype(np.float32))
+        xo = self.s0.particle_q.numpy().astype(np.float32)
+        vo = self.s0.particle_qd.numpy().astype(np.float32)
+        top = float(np.sqrt((vo.astype(np.float64) ** 2).sum(1).max())) if len(vo) else 0.0
+        return xo, vo, top
+
+
+class ClothEngine:
+    """A per-worker cache of simulators, keyed by garment, body topology and solver settings."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        self.config = config
+        self._sims: dict[str, _Sim] = {}
+
+    def identity(self) -> dict[str, Any]:
+        import newton
+        import warp
+
+        return {"newton": newton.__version__, "warp": warp.__version__, "config": self.config.model_dump(mode="json")}
+
+    def sim(self, garment: Garment, rig: Rig, params: SimParams) -> _Sim:
+        """The simulator of `garment` on `rig`'s body (bound to its rest pose)."""
+        h = hashlib.sha256()
+        for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(garment.material.model_dump_json().encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band"}).encode())
+        key = h.hexdigest()
+        if key not in self._sims:
+            if len(self._sims) >= 2:  # a worker seldom alternates between more garments
+                self._sims.pop(next(iter(self._sims)))
+            self._sims[key] = _Sim(garment, rig.vertices, rig.faces, params, self.config.device)
+        return self._sims[key]
+
+
+def load_cloth_engine(config: EngineConfig) -> ClothEngine:
+    import newton  # noqa: F401  # pyflakes: ignore -- fail early when it is missing
+
+    return ClothEngine(config)
+
+
+def _barycentric(tri: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of points p (N, 3) in triangles tri (N, 3, 3)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-30)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    return np.column_stack([1.0 - v - w, v, w])
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# quality
+def _edges(faces: np.ndarray) -> np.ndarray:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def edge_stretch(rest: np.ndarray, now: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(E,) float64: each edge's length over its rest length, minus 1."""
+    e = _edges(faces)
+    r = np.linalg.norm(rest[e[:, 0]].astype(np.float64) - rest[e[:, 1]], axis=1)
+    n = np.linalg.norm(now[e[:, 0]].astype(np.float64) - now[e[:, 1]], axis=1)
+    return n / np.maximum(r, 1e-12) - 1.0
+
+
+def vertex_masses(garment: Garment) -> np.ndarray:
+    """(N,) float64 [kg]: a third of each adjacent triangle's area times the areal density."""
+    v = garment.vertices.astype(np.float64)
+    f = garment.faces
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    m = np.zeros(len(v))
+    for k in range(3):
+        np.add.at(m, f[:, k], area / 3.0)
+    return m * garment.material.density
+
+
+def assess(garment: Garment, x: np.ndarray, v: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
+           frame: int, previous_kinetic: float | None, speed: float, params: SimParams) -> ClothState:
+    """The state with its quality checks; raises SimulationExploded instead of returning garbage."""
+    stretch = edge_stretch(garment.vertices, x, garment.faces)
+    smax = float(stretch.max()) if len(stretch) else 0.0
+    if not np.isfinite(x).all() or not np.isfinite(v).all() or smax > params.explode_stretch or speed > params.explode_speed:
+        what = ("non-finite positions" if not np.isfinite(x).all() else
+                f"edge stretch {smax:.2f} > {params.explode_stretch}" if smax > params.explode_stretch else
+                f"a vertex at {speed:.1f} m/s > {params.explode_speed}")
+        raise SimulationExploded(f"the cloth simulation exploded at frame {frame}: {what}; nothing was written for it "
+                                 "(lower the time step with more substeps, or check the body's motion at this frame)")
+    q = closest_points(body_vertices, body_faces, x, radius=0.05)
+    inside = float(((q.face >= 0) & (q.signed < 0)).mean())
+    kin = float(0.5 * (vertex_masses(garment) * (v.astype(np.float64) ** 2).sum(1)).sum())
+    ratio = kin / previous_kinetic if previous_kinetic and previous_kinetic > 1e-9 else 1.0
+    flags = []
+    if inside > params.max_inside_frac:
+        flags.append(f"{100 * inside:.1f}% of the garment inside the body")
+    if smax > params.max_stretch:
+        flags.append(f"max stretch {100 * smax:.0f}%")
+    if ratio > params.spike_ratio and kin > params.spike_floor:
+        flags.append(f"kinetic energy spike x{ratio:.0f} ({kin:.3f} J)")
+    return ClothState(positions=x.astype(np.float32), velocities=v.astype(np.float32), frame=frame, inside_frac=round(inside, 6),
+                      stretch_max=round(smax, 6), stretch_mean=round(float(np.abs(stretch).mean()), 6),
+                      stretch_p99=round(float(np.percentile(stretch, 99)) if len(stretch) else 0.0, 6), kinetic=kin,
+                      kinetic_ratio=round(ratio, 4), flagged="; ".join(flags))
+
+
+# --------------------------------------------------------------------------------------
+# tasks
+class DrapeParams(TaskParams):
+    """Drape at rest, then blend into the first frame's pose."""
+
+    sim: SimParams = SimParams()
+    settle_frames: int = Field(default=25, ge=1, le=500, description="frames in the rest pose, then as many blending into frame 0's pose")
+
+
+def _slerp_pose(rotvecs: np.ndarray, a: float) -> np.ndarray:
+    """A fraction `a` of each joint's rotation (rest -> pose), per joint about its own axis."""
+    return np.asarray(rotvecs, np.float64) * a
+
+
+@task(version=1, libraries=("newton", "warp-lang"))
+def drape(garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, params: DrapeParams) -> ClothState:
+    """The garment settled on the body at frame 0: `settle_frames` frames hanging on the body at
+    rest (damped), then as many frames in which the body blends from rest into `first`'s pose
+    (root motion included), then a last correction onto `first`'s own vertices (its skinning
+    can differ from the rig's by millimetres).
+
+    `first` is the body of the first frame (fields vertices (V, 3), root_translation (3,),
+    rotvecs (J, 3)); the result is the state at frame index -1 (before frame 0's node)."""
+    p = params.sim
+    poser = Poser(rig)
+    root0 = np.zeros(3)
+    rest = poser.full(root0, np.zeros_like(np.asarray(first.rotvecs, np.float64)))
+    sim = engine.sim(garment, rig, p)
+    dt = 1.0 / p.fps
+    x = garment.vertices.astype(np.float32)
+    v = np.zeros_like(x)
+    # the body is placed where its rest pose stands relative to frame 0's root
+    for _ in range(params.settle_frames):
+        x, v, _s = sim.advance(x, v, rest, rest, dt, p.substeps, damping=2.0)
+    prev = rest
+    target = np.asarray(first.vertices, np.float32)
+    posed_first = poser.full(np.asarray(first.root_translation, np.float64), np.asarray(first.rotvecs, np.float64))
+    for k in range(1, params.settle_frames + 1):
+        a = k / params.settle_frames
+        s = 0.5 - 0.5 * np.cos(np.pi * a)  # ease in and out
+        root = np.asarray(first.root_translation, np.float64) * s
+        body = poser.full(root, _slerp_pose(first.rotvecs, s)) + s * (target - posed_first)
+        x, v, _s = sim.advance(x, v, prev, body, dt, p.substeps, damping=1.0)
+        prev = body
+    for _ in range(3):  # let it come to rest on the first frame's body
+        x, v, speed = sim.advance(x, v, prev, target, dt, p.substeps, damping=2.0)
+        prev = target
+    return assess(garment, x, v, target, rig.faces, -1, None, speed, p)
+
+
+@task(version=1, libraries=("newton", "warp-lang"))
+def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedBody, after: PosedBody, engine: ClothEngine,
+                   params: SimParams) -> ClothState:
+    """One frame: the garment from `state` while the body moves from `before` to `after` (each
+    with vertices (V, 3) [m] in the world)."""
+    b0 = np.asarray(before.vertices, np.float32)
+    b1 = np.asarray(after.vertices, np.float32)
+    if b0.shape != (len(rig.vertices), 3) or b1.shape != b0.shape:
+        raise InputError(f"simulate_frame: the bodies must have ({len(rig.vertices)}, 3) vertices like the rig, got {b0.shape} and {b1.shape}")
+    if state.positions.shape != garment.vertices.shape:
+        raise InputError(f"simulate_frame: the state has {state.positions.shape} positions, the garment {garment.vertices.shape}")
+    sim = engine.sim(garment, rig, params)
+    x, v, speed = sim.advance(state.positions, state.velocities, b0, b1, 1.0 / params.fps, params.substeps, params.air_damping)
+    return assess(garment, x, v, b1, rig.faces, params.frame, state.kinetic, speed, params)
+
+
+__all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
+           "edge_stretch", "load_cloth_engine", "simulate_frame", "vertex_masses"]
