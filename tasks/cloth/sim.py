@@ -41,7 +41,7 @@ class SimParams(TaskParams):
     frame: int = Field(default=0, description="the frame this node simulates (bookkeeping; in the key)")
     fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate [1/s]")
     substeps: int = Field(default=10, ge=1, le=100, description="solver steps per frame (FACTS: 5 let a tube slide off the body)")
-    iterations: int = Field(default=6, ge=1, le=100, description="VBD iterations per substep (each ~13 ms for 5,700 vertices on one core)")
+    iterations: int = Field(default=8, ge=1, le=100, description="VBD iterations per substep (each ~13 ms for 5,700 vertices on one core; 6 let the drape into a pose with the arms down tear the armpits)")
     contact_ke: float = Field(default=1.0e5, gt=0, description="cloth-body contact stiffness [N/m]")
     contact_kd: float = Field(default=1.0e-2, ge=0, description="cloth-body contact damping")
     contact_margin: float = Field(default=0.01, gt=0, description="contacts are gathered this far from the body [m]")
@@ -58,7 +58,9 @@ class SimParams(TaskParams):
     # quality thresholds
     max_inside_frac: float = Field(default=0.01, ge=0, le=1, description="a frame with more garment vertices inside the body is flagged")
     max_stretch: float = Field(default=0.15, ge=0, description="a frame whose longest edge is stretched more than this (fraction of rest) is flagged")
-    explode_stretch: float = Field(default=1.0, gt=0, description="edge stretch beyond which the simulation has exploded: it stops")
+    explode_stretch: float = Field(default=1.0, gt=0, description=(
+        "the simulation has exploded (it stops) when 0.5 % of the edges are stretched beyond this (a single edge pinched "
+        "between arm and torso is not an explosion)"))
     spike_ratio: float = Field(default=25.0, gt=1, description="a frame whose kinetic energy jumps by this factor over the previous frame's is flagged")
     spike_floor: float = Field(default=0.02, ge=0, description="... when it also exceeds this many joules")
     explode_speed: float = Field(default=20.0, gt=0, description="a garment vertex faster than this [m/s] means an explosion: it stops")
@@ -354,12 +356,15 @@ def assess(garment: Garment, x: np.ndarray, v: np.ndarray, body_vertices: np.nda
     """The state with its quality checks; raises SimulationExploded instead of returning garbage."""
     stretch = edge_stretch(garment.vertices, x, garment.faces)
     smax = float(stretch.max()) if len(stretch) else 0.0
-    if not np.isfinite(x).all() or not np.isfinite(v).all() or smax > params.explode_stretch or speed > params.explode_speed:
-        what = ("non-finite positions" if not np.isfinite(x).all() else
-                f"edge stretch {smax:.2f} > {params.explode_stretch}" if smax > params.explode_stretch else
-                f"a vertex at {speed:.1f} m/s > {params.explode_speed}")
-        raise SimulationExploded(f"the cloth simulation exploded at frame {frame}: {what}; nothing was written for it "
-                                 "(lower the time step with more substeps, or check the body's motion at this frame)")
+    finite = bool(np.isfinite(x).all() and np.isfinite(v).all())
+    torn = float(np.percentile(stretch, 99.5)) if finite and len(stretch) else 0.0
+    if not finite or torn > params.explode_stretch or speed > params.explode_speed:
+        what = ("non-finite positions" if not finite else
+                f"0.5 % of the edges stretched beyond {100 * torn:.0f} % (> {100 * params.explode_stretch:.0f} %)"
+                if torn > params.explode_stretch else f"a vertex at {speed:.1f} m/s > {params.explode_speed}")
+        where = f"at frame {frame}" if frame >= 0 else "while draping it onto the first frame's pose"
+        raise SimulationExploded(f"the cloth simulation exploded {where}: {what}; nothing was written for it "
+                                 "(more substeps, or check the body's motion there)")
     q = closest_points(body_vertices, body_faces, x, radius=0.05)
     inside = float(((q.face >= 0) & (q.signed < 0)).mean())
     kin = float(0.5 * (vertex_masses(garment) * (v.astype(np.float64) ** 2).sum(1)).sum())
