@@ -534,6 +534,22 @@ def list_sequences(sequences: SeqDirOpt = None) -> None:
 
 
 @app.command()
+def garments() -> None:
+    """List the built-in garments (name a built-in, or a mesh file, as `cloth: {garment: ...}` in a sequence spec).
+
+    Example: [bold]reclothe garments[/]
+    """
+    from schemas.garment import BUILTIN_GARMENTS, Material
+
+    for name, what in BUILTIN_GARMENTS.items():
+        out_console.print(f"{name}\t{what}", highlight=False)
+    m = Material()
+    out_console.print(f"default material: {m.density} kg/m^2, stretch {m.stretch_stiffness:g} N/m, bend {m.bend_stiffness:g}, "
+                      f"friction {m.friction}, colour {m.color}; any mesh file trimesh reads (OBJ, PLY, glTF) in the "
+                      "body's rest pose also works: `cloth: {garment: {source: coat.obj}}`", highlight=False)
+
+
+@app.command()
 def stages() -> None:
     """List the pipeline's stages in order.
 

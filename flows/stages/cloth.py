@@ -17,8 +17,18 @@ from flows.stages import Context
 from flows.stages.synth import BODY
 from store.hashing import file_digest
 from schemas.errors import InputError
+from schemas.garment import Material
 from tasks.cloth.garment import Garment, GarmentParams, TruthRigParams, make_garment, truth_rig
-from tasks.cloth.render import GarmentRenderParams, PreviewParams, TruthLightParams, layer_over, render_garment, truth_lights
+from tasks.cloth.render import (
+    GarmentRenderParams,
+    PreviewParams,
+    TextureParams,
+    TruthLightParams,
+    layer_over,
+    load_texture,
+    render_garment,
+    truth_lights,
+)
 from tasks.cloth.sim import ClothState, DrapeParams, EngineConfig, SimParams, drape, load_cloth_engine, simulate_frame
 
 STAGE = "cloth"
@@ -50,6 +60,15 @@ def sources(ctx: Context, which: str) -> tuple[dict[int, Out], Out, dict[int, Ou
     return body["bodies"], body["rig"], light["lights"]
 
 
+#: the material's fields only the renderer reads
+LOOK = ("color", "texture", "texture_scale", "sheen", "roughness")
+
+
+def mechanics(material: Material) -> Material:
+    """The material with its look at the defaults: what the simulation depends on."""
+    return material.model_copy(update={k: Material.model_fields[k].default for k in LOOK})
+
+
 def garment_node(ctx: Context, rig: Out, tag: str) -> Node:
     spec = ctx.seq.spec.cloth.garment
     files: dict[str, FileInput] = {}
@@ -59,8 +78,22 @@ def garment_node(ctx: Context, rig: Out, tag: str) -> Node:
             raise InputError(f"sequence {ctx.seq.name!r}: cloth.garment.source {spec.source!r} is neither a built-in "
                              f"nor a file ({path} does not exist)")
         files["source"] = FileInput(path=str(path), digest=file_digest(path))
+    # the look is the renderer's: a new colour re-renders, it does not re-simulate
+    mech = spec.model_copy(update={"material": mechanics(spec.material)})
     return ctx.add(Node(f"cloth/{tag}garment", make_garment, STAGE, inputs={"rig": rig}, files=files,
-                        params=GarmentParams(spec=spec)))
+                        params=GarmentParams(spec=mech)))
+
+
+def texture_node(ctx: Context) -> Out | None:
+    tex = ctx.seq.spec.cloth.garment.material.texture
+    if tex is None:
+        return None
+    path = ctx.seq.spec.resolve(tex, ctx.seq.base_dir)
+    if not path.is_file():
+        raise InputError(f"sequence {ctx.seq.name!r}: cloth.garment.material.texture {tex!r}: {path} does not exist")
+    n = ctx.add(Node("cloth/texture", load_texture, STAGE, files={"image": FileInput(path=str(path), digest=file_digest(path))},
+                     params=TextureParams()))
+    return Out(n.id)
 
 
 def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
@@ -91,12 +124,15 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         prev = f
     layers: dict[int, Out] = {}
     camera = ing["camera"]
+    texture = texture_node(ctx)
     for k, f in enumerate(frames):
         inputs = {"state": states[f], "garment": g, "body": bodies[f], "rig": rig, "lights": lights[f], "camera": camera}
         if k:
             inputs["previous"] = states[frames[k - 1]]
+        if texture is not None:
+            inputs["texture"] = texture
         n = ctx.add(Node(f"cloth/{tag}layer/{f:06d}", render_garment, STAGE, inputs=inputs,
-                         params=GarmentRenderParams(frame=f), frame=f))
+                         params=GarmentRenderParams(frame=f, material=spec.garment.material), frame=f))
         layers[f] = Out(n.id)
     from tasks.ingest.contact import ContactSheetParams, contact_sheet, sample_frames
 

@@ -337,7 +337,8 @@ def check_garment(v: np.ndarray, f: np.ndarray, rig: Rig, name: str) -> None:
     ext, bext = v.max(0) - v.min(0), body.max(0) - body.min(0)
     size, bsize = float(np.linalg.norm(ext)), float(np.linalg.norm(bext))
     if size > 5 * bsize or size < 0.05 * bsize:
-        guess = " (centimetres? scale by 0.01)" if 50 < size / bsize < 200 else " (millimetres? scale by 0.001)" if size / bsize > 200 else ""
+        r = size / bsize
+        guess = " (centimetres? scale by 0.01)" if 10 < r < 300 else " (millimetres? scale by 0.001)" if r >= 300 else ""
         raise InputError(f"garment {name!r}: its extent is {size:.3g} units against the body's {bsize:.2f} m: "
                          f"wrong units{guess}; garments are in metres")
     if ext[1] > 1.5 * max(ext[2], 1e-9) and ext[1] > 0.5 * bext[2]:

@@ -25,6 +25,7 @@ from pydantic import Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
+from schemas.garment import Material
 from tasks.body.rig import Rig
 from tasks.camera import Camera
 from tasks.cloth.garment import Garment
@@ -34,7 +35,7 @@ from tasks.render.color import linear_to_srgb8
 from tasks.synth.recipes import SequencePlan
 from tasks.render.embree import EPS, AOParams, Mesh, Scene, View, ambient_occlusion, camera_rays
 
-__all__ = ["GarmentLayer", "GarmentRenderParams", "PreviewParams", "TruthLightParams", "layer_over", "render_garment", "sheen_brdf", "truth_lights"]
+__all__ = ["GarmentLayer", "GarmentRenderParams", "PreviewParams", "TextureParams", "load_texture", "TruthLightParams", "layer_over", "render_garment", "sheen_brdf", "truth_lights"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class GarmentRenderParams(TaskParams):
     ao_rays: int = Field(default=16, ge=1, description="ambient-occlusion rays per garment vertex")
     ao_dist: float = Field(default=0.3, gt=0, description="occluders farther than this [m] do not darken the ambient light")
     pad: int = Field(default=4, ge=0, description="pixels around the actor's projected bounding box")
+    material: Material | None = Field(default=None, description="the look (colour, texture scale, sheen); None: the garment's own")
     seed: int = 0
 
 
@@ -107,14 +109,14 @@ def _project(view: View, pts: np.ndarray) -> np.ndarray:
     return uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-9)
 
 
-def _albedo(garment: Garment, texture: np.ndarray | None, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _albedo(garment: Garment, mat: Material, texture: np.ndarray | None, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     from tasks.render.embree import _texture
 
     if texture is None:
-        return np.broadcast_to(np.asarray(garment.material.color, np.float32), (len(prim), 3)).copy()
+        return np.broadcast_to(np.asarray(mat.color, np.float32), (len(prim), 3)).copy()
     c = garment.uv[garment.uv_faces[prim]]
     uv = c[:, 0] * (1 - u - v)[:, None] + c[:, 1] * u[:, None] + c[:, 2] * v[:, None]
-    return _texture(texture, uv * np.float32(garment.material.texture_scale))
+    return _texture(texture, uv * np.float32(mat.texture_scale))
 
 
 @task(version=1, libraries=("embreex",))
@@ -204,8 +206,8 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
             flip = np.einsum("ij,ij->i", nrm, view_dir) < 0  # two-sided: the inside of a sleeve faces the camera
             nrm[flip] *= -1
             a_o = (ao[f[:, 0]] * w0[:, 0] + ao[f[:, 1]] * w1[:, 0] + ao[f[:, 2]] * w2[:, 0]).astype(np.float32)
-            alb = _albedo(garment, texture, prim, u, v)
-            mat = garment.material
+            mat = params.material or garment.material
+            alb = _albedo(garment, mat, texture, prim, u, v)
             sheen_col = np.float32(mat.sheen) * (0.5 + 0.5 * alb)
             rad = alb * np.asarray(lights.ambient, np.float32)[None] * a_o[:, None]
             n_v = np.clip(np.einsum("ij,ij->i", nrm, view_dir), 0, 1)
@@ -301,6 +303,27 @@ def truth_lights(plan: SequencePlan, params: TruthLightParams) -> Lights:
                   centre=pos.mean(axis=0).astype(np.float32), valid=True, residual=0.0, points=0,
                   active=int((rgb.max(1) > 0).sum()), frame=i)
 
+
+
+class TextureParams(TaskParams):
+    max_size: int = Field(default=2048, ge=16, description="textures larger than this are scaled down [px]")
+
+
+@task(version=1, libraries=("opencv-python-headless",))
+def load_texture(image: str, params: TextureParams) -> np.ndarray:
+    """A garment texture file (any image OpenCV reads, sRGB) as (h, w, 3) float32 linear RGB."""
+    import cv2
+
+    from tasks.render.color import srgb_to_linear
+
+    img = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"garment texture {image}: OpenCV could not read it as an image")
+    h, w = img.shape[:2]
+    if max(h, w) > params.max_size:
+        k = params.max_size / max(h, w)
+        img = cv2.resize(img, (max(1, round(w * k)), max(1, round(h * k))), interpolation=cv2.INTER_AREA)
+    return srgb_to_linear(cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0).astype(np.float32)
 
 
 class PreviewParams(TaskParams):

@@ -49,18 +49,19 @@ class SimParams(TaskParams):
         "directional strain limit against sag: no edge stays stretched beyond this fraction while the garment hangs "
         "(None: off, VBD alone)"))
     sag_band: float = Field(default=0.008, gt=0, description="height of the bands the top-down pass works through [m]")
-    tether_radius: float = Field(default=0.03, ge=0, description=(
+    tether_radius: float = Field(default=0.08, ge=0, description=(
         "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
-        "it sat on the rest body, carried along by the skin; VBD's few iterations alone let a 1 cm garment sag off the "
-        "shoulders (0: off)"))
+        "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
+        "radii force the skin's own skinning stretch onto the cloth when the arms rise; 0: off)"))
     tether_loose: float = Field(default=1.5, ge=0, description="the radius grows by this much per metre the vertex stood off the skin at rest (a skirt swings)")
     air_damping: float = Field(default=0.0, ge=0, description="velocity damping per second while draping (0: none)")
     # quality thresholds
     max_inside_frac: float = Field(default=0.01, ge=0, le=1, description="a frame with more garment vertices inside the body is flagged")
     max_stretch: float = Field(default=0.15, ge=0, description="a frame whose longest edge is stretched more than this (fraction of rest) is flagged")
-    explode_stretch: float = Field(default=1.0, gt=0, description=(
+    explode_stretch: float = Field(default=3.0, gt=0, description=(
         "the simulation has exploded (it stops) when 0.5 % of the edges are stretched beyond this (a single edge pinched "
-        "between arm and torso is not an explosion)"))
+        "between arm and torso is not an explosion; arms raised overhead stretch a T-shirt's shoulders by 100 % in "
+        "places and are flagged, not stopped)"))
     spike_ratio: float = Field(default=25.0, gt=1, description="a frame whose kinetic energy jumps by this factor over the previous frame's is flagged")
     spike_floor: float = Field(default=0.02, ge=0, description="... when it also exceeds this many joules")
     explode_speed: float = Field(default=20.0, gt=0, description="a garment vertex faster than this [m/s] means an explosion: it stops")
@@ -300,7 +301,7 @@ class ClothEngine:
 
 
 def load_cloth_engine(config: EngineConfig) -> ClothEngine:
-    import newton  # noqa: F401  # pyflakes: ignore -- fail early when it is missing
+    __import__("newton")  # fail here, at the worker's start, when it is missing
 
     return ClothEngine(config)
 

@@ -1,0 +1,265 @@
+"""Garments, the cloth simulation on a moving body, the garment layer, and the cloth stage."""
+
+from __future__ import annotations
+
+import dataclasses
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from schemas.errors import InputError
+from schemas.garment import BUILTIN_GARMENTS, ClothSpec, GarmentSpec, Material
+from tasks.body.joints import INDEX, J
+
+
+# --------------------------------------------------------------------------------------
+# fixtures
+@pytest.fixture(scope="module")
+def rig(body):
+    from tasks.body.model import Shape
+    from tasks.body.rig import RigParams, build_rig
+
+    return build_rig(body, Shape(), RigParams())
+
+
+@pytest.fixture(scope="module")
+def coarse_shirt(rig):
+    from tasks.cloth.garment import GarmentParams, make_garment
+
+    return make_garment(rig, GarmentParams(spec=GarmentSpec(source="tshirt"), subdivide=0))
+
+
+def _pose(rig, arms: float, twist: float = 0.0, shift=(0.0, 0.0, 0.0)):
+    from tasks.body.rig import Poser
+    from tasks.cloth.sim import PosedBody
+
+    r = np.zeros((J, 3))
+    r[INDEX["upperarm01.L"], 1], r[INDEX["upperarm01.R"], 1] = -arms, arms
+    r[INDEX["spine03"], 2] = twist
+    root = np.asarray(shift, np.float64)
+    return PosedBody(vertices=Poser(rig).full(root, r), root_translation=root.astype(np.float32), rotvecs=r.astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------
+# garments
+def test_specs_take_a_name_or_a_mesh_and_check_the_material():
+    assert ClothSpec.model_validate({"garment": "dress"}).garment.source == "dress"
+    assert not GarmentSpec(source="coat.obj").builtin and GarmentSpec(source="tshirt").builtin
+    with pytest.raises(ValueError, match="linear RGB"):
+        Material(color=(1.2, 0.0, 0.0))
+    assert set(BUILTIN_GARMENTS) == {"tshirt", "longsleeve", "dress", "newton-shirt"}
+
+
+@pytest.mark.body
+@pytest.mark.parametrize("kind", ["tshirt", "longsleeve", "dress"])
+def test_procedural_garments_cover_their_parts_with_openings_and_stand_off_the_skin(rig, kind):
+    from tasks.cloth.garment import GarmentParams, boundary_loops, make_garment
+    from tasks.cloth.query import closest_points
+
+    g = make_garment(rig, GarmentParams(spec=GarmentSpec(source=kind)))
+    assert 3000 < len(g.vertices) < 12000 and g.faces.dtype == np.int32
+    loops = boundary_loops(g.faces)
+    assert len(loops) == 4  # collar, hem, two sleeves (armholes for the dress)
+    q = closest_points(rig.vertices, rig.faces, g.vertices, radius=0.5)
+    assert (q.signed > 0).all() and np.median(q.signed) > 0.005  # outside the skin, with ease
+    h = rig.heads
+    z = g.vertices[:, 2]
+    knee = h[INDEX["lowerleg01.L"], 2]
+    lowest = min(float(z[lp].mean()) for lp in loops)
+    if kind == "dress":
+        assert knee < lowest < h[INDEX["root"], 2] - 0.2  # a skirt to above the knees
+        assert np.abs(g.vertices[:, 0]).max() < h[INDEX["upperarm01.L"], 0] + 0.06  # sleeveless
+    else:
+        assert h[INDEX["root"], 2] - 0.15 < lowest < h[INDEX["spine04"], 2]  # hem at the hips
+        reach = np.abs(g.vertices[:, 0]).max()
+        elbow, wrist = h[INDEX["lowerarm01.L"], 0], h[INDEX["wrist.L"], 0]
+        assert (reach < elbow) if kind == "tshirt" else (reach > 0.9 * wrist)
+    e = np.linalg.norm(g.vertices[g.faces] - g.vertices[np.roll(g.faces, 1, axis=1)], axis=2)
+    assert e.min() > 0.3 * np.median(e)  # even triangles: the short edges were collapsed
+    assert g.uv_faces.shape == g.faces.shape and np.isfinite(g.uv).all()
+
+
+def test_bad_user_garments_are_rejected_before_simulating(tmp_path):
+    import trimesh
+
+    from tasks.cloth.garment import check_garment, load_user_mesh
+
+    box = trimesh.creation.box((0.4, 0.25, 0.6))
+    body = SimpleNamespace(vertices=np.asarray(trimesh.creation.box((0.4, 0.3, 1.7)).vertices, np.float32))
+    v, f = np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64)
+    check_garment(v, f, body, "ok")  # a garment over the body passes
+    with pytest.raises(InputError, match="wrong units.*centimetres"):
+        check_garment(v * 100, f, body, "cm")
+    with pytest.raises(InputError, match="does not overlap"):
+        check_garment(v + [5.0, 0, 0], f, body, "far")
+    with pytest.raises(InputError, match="Y-up"):
+        check_garment(v[:, [0, 2, 1]] * [1, 2.5, 0.3], f, body, "yup")
+    bad = np.concatenate([f, [[0, 0, 1]]])
+    with pytest.raises(InputError, match="1 of 13 triangles are degenerate"):
+        check_garment(v, bad, body, "degenerate")
+    with pytest.raises(InputError, match="no such file"):
+        load_user_mesh(str(tmp_path / "missing.obj"))
+    (tmp_path / "junk.obj").write_text("this is not a mesh\n")
+    with pytest.raises(InputError, match="junk.obj"):
+        load_user_mesh(str(tmp_path / "junk.obj"))
+    box.export(tmp_path / "box.obj")
+    v2, f2, _uv = load_user_mesh(str(tmp_path / "box.obj"))
+    assert len(f2) == 12 and v2.shape[1] == 3
+
+
+# --------------------------------------------------------------------------------------
+# simulation
+@pytest.mark.body
+def test_the_garment_follows_the_moving_body_outside_it_and_deterministically(rig, coarse_shirt):
+    from tasks.cloth.sim import DrapeParams, EngineConfig, SimParams, drape, load_cloth_engine, simulate_frame
+
+    engine = load_cloth_engine(EngineConfig())
+    frames = [_pose(rig, a, t, (0.02 * k, 0.0, 0.0)) for k, (a, t) in enumerate([(0.0, 0.0), (0.15, 0.05), (0.3, 0.1), (0.45, 0.15)])]
+    s = drape(coarse_shirt, rig, frames[0], engine, DrapeParams(settle_frames=3))
+    states = [s]
+    for k in range(1, len(frames)):
+        states.append(simulate_frame(states[-1], coarse_shirt, rig, frames[k - 1], frames[k], engine, SimParams(frame=k)))
+    for st in states:
+        assert st.inside_frac <= 0.01 and st.stretch_p99 < 0.3 and np.isfinite(st.positions).all()
+    # the shirt moved with the body: its centre shifted with the root (6 cm along x)
+    shift = states[-1].positions.mean(0) - states[0].positions.mean(0)
+    assert 0.03 < shift[0] < 0.09
+    # a node's result depends only on its inputs: recomputed from the stored state in a fresh engine
+    again = simulate_frame(states[2], coarse_shirt, rig, frames[2], frames[3], load_cloth_engine(EngineConfig()), SimParams(frame=3))
+    assert np.array_equal(again.positions, states[3].positions) and np.array_equal(again.velocities, states[3].velocities)
+
+
+def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():
+    from tasks.cloth.garment import Garment
+    from tasks.cloth.sim import SimParams, SimulationExploded, assess
+
+    v = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.01, 0.01, 0]], np.float32)
+    f = np.array([[0, 1, 2], [1, 3, 2]], np.int32)
+    g = Garment("patch", v, f, np.zeros((6, 2), np.float32), np.arange(6, dtype=np.int32).reshape(2, 3), Material())
+    body = np.array([[0, 0, -1], [1, 0, -1], [0, 1, -1]], np.float32)
+    faces = np.array([[0, 1, 2]], np.int32)
+    with pytest.raises(SimulationExploded, match="frame 7: non-finite"):
+        assess(g, np.full_like(v, np.nan), np.zeros_like(v), body, faces, 7, None, 0.0, SimParams())
+    torn = v * [3.0, 3.0, 1.0]
+    with pytest.raises(SimulationExploded, match="frame 8: 0.5 % of the edges stretched beyond 200 %"):
+        assess(g, torn, np.zeros_like(v), body, faces, 8, None, 0.0, SimParams())
+    with pytest.raises(SimulationExploded, match="draping"):
+        assess(g, v, np.zeros_like(v), body, faces, -1, None, 50.0, SimParams())
+    ok = assess(g, v * [1.2, 1.0, 1.0], np.zeros_like(v), body, faces, 9, None, 0.0, SimParams())
+    assert ok.flagged == "max stretch 20%" and ok.inside_frac == 0.0
+
+
+# --------------------------------------------------------------------------------------
+# rendering
+def test_sheen_brightens_grazing_views():
+    from tasks.cloth.render import sheen_brdf
+
+    n_l = np.full(3, 0.8)
+    front, side, grazing = sheen_brdf(n_l, np.array([1.0, 0.5, 0.1]), np.array([0.95, 0.7, 0.3]), 0.6)
+    assert 0 < front < side < grazing
+
+
+def _scene():
+    """A 20 x 20 cm garment patch 5 cm in front of a 60 x 60 cm body wall, 2 m from the camera, lit from the side."""
+    from tasks.camera import Camera
+    from tasks.cloth.garment import Garment
+    from tasks.cloth.sim import ClothState
+    from tasks.light.illum import Lights
+
+    n = 11
+    xs, zs = np.meshgrid(np.linspace(-0.1, 0.1, n), np.linspace(-0.1, 0.1, n))
+    v = np.column_stack([xs.ravel(), np.full(n * n, -0.05), zs.ravel()]).astype(np.float32)
+    f = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            f += [[a, a + 1, a + n], [a + 1, a + n + 1, a + n]]
+    f = np.array(f, np.int32)
+    uv = v[:, [0, 2]][f].reshape(-1, 2)
+    g = Garment("patch", v, f, uv, np.arange(len(uv), dtype=np.int32).reshape(-1, 3), Material(color=(0.5, 0.1, 0.1)))
+    wall = np.array([[-0.3, 0, -0.3], [0.3, 0, -0.3], [0.3, 0, 0.3], [-0.3, 0, 0.3]], np.float32)
+    rig = SimpleNamespace(vertices=wall, faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32), body_part=np.full(4, 3, np.int8))
+    R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)  # looking along +y
+    t = -R @ np.array([0.0, -2.0, 0.0])
+    K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    cam = Camera(K=np.stack([K, K]), R=np.stack([R, R]), t=np.stack([t, t]), width=160, height=120)
+    lights = Lights(positions=np.array([[1.5, -1.0, 0.0]], np.float32), intensity=np.full((1, 3), 4.0, np.float32),
+                    ambient=np.zeros(3, np.float32), centre=np.zeros(3, np.float32), valid=True, residual=0.0, points=0,
+                    active=1, frame=1)
+    state = lambda x: ClothState(x, np.zeros_like(x), 1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, "")  # noqa: E731
+    return g, rig, cam, lights, state
+
+
+def test_the_garment_layer_covers_occludes_shadows_and_moves_as_projected():
+    from tasks.cloth.render import GarmentRenderParams, render_garment
+
+    g, rig, cam, lights, state = _scene()
+    body = SimpleNamespace(vertices=rig.vertices)
+    prev = state(g.vertices - np.array([0.02, 0.0, 0.0], np.float32))  # it moved 2 cm to the right since
+    lay = render_garment(state(g.vertices), g, body, rig, lights, cam, GarmentRenderParams(frame=1), previous=prev)
+    alpha = lay.full("linear")[..., 3].astype(np.float32)
+    # 20 cm at 1.95 m with f = 200 px: a 20.5 px square
+    assert abs(alpha.sum() - (0.2 * 200 / 1.95) ** 2) < 12
+    depth = lay.full("depth", np.inf)
+    assert np.isclose(np.median(depth[np.isfinite(depth)]), 1.95, atol=1e-3)
+    inside = alpha > 0.99
+    mv = lay.full("motion")[inside]
+    assert np.allclose(mv[:, 0], 0.02 * 200 / 1.95, atol=0.05) and np.allclose(mv[:, 1], 0.0, atol=0.05)
+    # the body shows around it, with its part label; the garment shadows the wall behind it
+    part = lay.full("body_part", -1)
+    assert (part[(alpha == 0) & np.isfinite(lay.full("body_depth", np.inf))] == 3).all()
+    shade = lay.full("body_shade", 1.0).astype(np.float32)
+    assert shade.min() < 0.05 and np.isclose(np.median(shade[part == 3]), 1.0)
+    # premultiplied: colour never exceeds alpha, and the red cloth is red
+    lin = lay.full("linear").astype(np.float32)
+    assert (lin[..., :3] <= lin[..., 3:] * 10).all() and lin[inside][:, 0].mean() > 3 * lin[inside][:, 1].mean()
+    assert lay.srgb.dtype == np.uint8 and (lay.srgb[..., 3] == np.rint(lay.linear[..., 3].astype(np.float32) * 255)).all()
+
+
+def test_a_hand_in_front_hides_the_garment():
+    from tasks.cloth.render import GarmentRenderParams, render_garment
+
+    g, rig, cam, lights, state = _scene()
+    hand = np.array([[-0.03, -0.3, -0.03], [0.03, -0.3, -0.03], [0.03, -0.3, 0.03], [-0.03, -0.3, 0.03]], np.float32)
+    both = SimpleNamespace(vertices=np.concatenate([rig.vertices, hand]), faces=np.concatenate([rig.faces, rig.faces + 4]),
+                           body_part=np.array([3, 3, 3, 3, 15, 15, 15, 15], np.int8))
+    lay = render_garment(state(g.vertices), g, SimpleNamespace(vertices=both.vertices), both, lights, cam, GarmentRenderParams(frame=1))
+    part = lay.full("body_part", -1)
+    alpha = lay.full("linear")[..., 3].astype(np.float32)
+    import cv2
+
+    hand_px = cv2.erode((part == 15).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # inside its anti-aliased edge
+    assert hand_px.sum() > 20 and alpha[hand_px].max() == 0.0 and alpha[part == 15].mean() < 0.3
+
+
+# --------------------------------------------------------------------------------------
+# the stage
+@pytest.mark.body
+def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_changed(tmp_path):
+    from flows.pipeline import augment, evaluate
+    from flows.run import Runner
+    from store import Store
+    from tests.test_synth import tiny
+
+    base = tiny(tmp_path, width=160, height=96, frames=4, fps=25.0,
+                motion=[{"t": 0.0, "preset": "mountain"}, {"t": 1.0, "preset": "arms_up"}])
+    cloth = ClothSpec(geometry="truth", settle_frames=2)
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"cloth": cloth}))
+    st = Store(tmp_path / "st")
+    with Runner(st, scheduler="sync") as r:
+        ctx, summary = augment(seq, st, r, out_dir=tmp_path / "out")
+    assert "cloth" in summary["stages"] and "body" in summary["stopped"]
+    d = tmp_path / "out" / "cloth"
+    assert all((d / f).stat().st_size > 0 for f in ("garment.ply", "garment_first.ply", "quality.json", "cloth_sheet.png"))
+    with Runner(st, scheduler="sync") as r:
+        m = evaluate(seq, st, r, stage="cloth")
+    assert m["frames"] == 4 and m["geometry_truth"] and m["penetration_frac_max"] <= 0.01 and m["explosions"] == 0
+    assert m["sim_s_per_frame"] > 0 and m["render_s_per_frame"] > 0
+    # a new colour re-renders the layers and reuses every simulated frame
+    blue = cloth.model_copy(update={"garment": GarmentSpec(source="tshirt", material=Material(color=(0.1, 0.1, 0.6)))})
+    seq2 = dataclasses.replace(base, spec=base.spec.model_copy(update={"cloth": blue}))
+    with Runner(st, scheduler="sync") as r:
+        ctx2, _ = augment(seq2, st, r, out_dir=None)
+    ran = set(ctx2.result.ran)
+    assert any("/layer/" in n for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
