@@ -517,6 +517,73 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     return out
 
 
+def bench_cloth(frames: int = 10, start: int = 60) -> dict[str, float]:
+    """The cloth stage on one core (warp's CPU kernels use one thread anyway; Embree pinned too):
+    each built-in procedural garment draped on yoga's true body and simulated over `frames`
+    frames from `start` (the arms rising), then its garment layer rendered at 1080p under the
+    true lights. cloth.sim_s_per_frame is the dress (the largest of the 5,000-10,000-vertex
+    garments); the first simulator's build, which includes warp's kernel compilation when
+    ~/.cache/warp is cold, is reported apart as cloth.first_build_s."""
+    import os
+
+    from tasks.body.model import BodyModel
+    from tasks.camera import Camera
+    from tasks.cloth.garment import GarmentParams, TruthRigParams, make_garment, truth_rig
+    from tasks.cloth.render import GarmentRenderParams, TruthLightParams, render_garment, truth_lights
+    from tasks.cloth.sim import DrapeParams, EngineConfig, PosedBody, SimParams, drape, load_cloth_engine, simulate_frame
+    from tasks.synth.frame import PoseFrameParams, pose_frame
+    from tasks.synth.recipes import plan_sequence, yoga
+    from schemas.garment import GarmentSpec
+
+    body = BodyModel()
+    p = yoga()
+    plan = plan_sequence(p)
+    cam = Camera(K=plan.K, R=plan.R, t=plan.t, width=p.width, height=p.height)
+    rig = truth_rig(body, TruthRigParams(shape=p.shape))
+    poses = {f: pose_frame(plan, body, PoseFrameParams(frame=f, shape=p.shape)) for f in range(start, start + frames + 1)}
+    bodies = {f: PosedBody(b.vertices, b.root_translation, b.rotvecs) for f, b in poses.items()}
+    affinity = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(affinity)})
+    out: dict[str, float] = {}
+    try:
+        engine = load_cloth_engine(EngineConfig())
+        for k, kind in enumerate(("dress", "tshirt", "longsleeve")):
+            g = make_garment(rig, GarmentParams(spec=GarmentSpec(source=kind)))
+            sp = SimParams(fps=p.fps)
+            t0 = time.perf_counter()
+            engine.sim(g, rig, sp)
+            if k == 0:
+                out["cloth.first_build_s"] = round(time.perf_counter() - t0, 3)
+            t0 = time.perf_counter()
+            state = drape(g, rig, bodies[start], engine, DrapeParams(sim=sp, settle_frames=5))
+            drape_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            states = [state]
+            for f in range(start + 1, start + frames + 1):
+                states.append(simulate_frame(states[-1], g, rig, bodies[f - 1], bodies[f], engine, SimParams(frame=f, fps=p.fps)))
+            per = (time.perf_counter() - t0) / frames
+            out[f"cloth.sim_s_per_frame.{kind}"] = round(per, 3)
+            out[f"cloth.vertices.{kind}"] = int(len(g.vertices))
+            out[f"cloth.stretch_p99_max.{kind}"] = round(max(s.stretch_p99 for s in states), 4)
+            out[f"cloth.inside_frac_max.{kind}"] = round(max(s.inside_frac for s in states), 5)
+            if kind == "dress":
+                out["cloth.sim_s_per_frame"] = round(per, 3)
+                out["cloth.drape_s"] = round(drape_s, 3)
+                t_r = []
+                for f, st in zip(range(start, start + frames + 1), states):
+                    L = truth_lights(plan, TruthLightParams(frame=f, ambient=p.ambient))
+                    t0 = time.perf_counter()
+                    render_garment(st, g, bodies[f], rig, L, cam, GarmentRenderParams(frame=f))
+                    t_r.append(time.perf_counter() - t0)
+                out["cloth.render_s_per_frame"] = round(float(np.mean(t_r)), 3)
+            print(f"  cloth {kind}: {len(g.vertices)} vertices, {per:.3f} s per simulated frame", flush=True)
+    finally:
+        os.sched_setaffinity(0, affinity)
+    print(f"  cloth: render {out['cloth.render_s_per_frame']} s per 1080p layer; first simulator build {out['cloth.first_build_s']} s",
+          flush=True)
+    return out
+
+
 def machine() -> dict[str, object]:
     return {
         "machine.cpus": os.cpu_count() or 0,
@@ -531,11 +598,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light,cloth",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
                          "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train), fit (initial "
                          "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers), "
-                         "light (colour sampling, lights and albedo clustering on one core)")
+                         "light (colour sampling, lights and albedo clustering on one core), cloth (garments simulated and "
+                         "rendered on one core)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
                          "reused; default: a temporary one, rendering first)")
@@ -562,6 +630,8 @@ def main() -> None:
         results.update(bench_body_sequence("yoga-small" if a.quick else "yoga", a.store))
     if "light" in only:
         results.update(bench_light(2 if a.quick else 3, 30 if a.quick else 299))
+    if "cloth" in only:
+        results.update(bench_cloth(4 if a.quick else 10))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

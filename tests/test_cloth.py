@@ -141,8 +141,8 @@ def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():
     faces = np.array([[0, 1, 2]], np.int32)
     with pytest.raises(SimulationExploded, match="frame 7: non-finite"):
         assess(g, np.full_like(v, np.nan), np.zeros_like(v), body, faces, 7, None, 0.0, SimParams())
-    torn = v * [3.0, 3.0, 1.0]
-    with pytest.raises(SimulationExploded, match="frame 8: 0.5 % of the edges stretched beyond 200 %"):
+    torn = v * [5.0, 5.0, 1.0]
+    with pytest.raises(SimulationExploded, match="frame 8: 0.5 % of the edges stretched beyond 400 % \\(> 300 %\\)"):
         assess(g, torn, np.zeros_like(v), body, faces, 8, None, 0.0, SimParams())
     with pytest.raises(SimulationExploded, match="draping"):
         assess(g, v, np.zeros_like(v), body, faces, -1, None, 50.0, SimParams())
@@ -263,3 +263,24 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
         ctx2, _ = augment(seq2, st, r, out_dir=None)
     ran = set(ctx2.result.ran)
     assert any("/layer/" in n for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
+
+
+@pytest.mark.body
+def test_newton_shirt_and_a_user_mesh_are_placed_and_pushed_out_of_the_skin(rig, coarse_shirt, tmp_path):
+    import trimesh
+
+    from tasks.cloth.garment import GarmentParams, make_garment
+    from tasks.cloth.query import closest_points
+
+    shirt = make_garment(rig, GarmentParams(spec=GarmentSpec(source="newton-shirt")))
+    neck = rig.heads[INDEX["neck01"]]
+    assert abs(shirt.vertices[:, 2].max() - neck[2]) < 0.08 and abs(shirt.vertices[:, 0].mean()) < 0.02
+    assert (closest_points(rig.vertices, rig.faces, shirt.vertices, 0.5).signed > 0).all()
+    # a user's mesh: the coarse T-shirt pushed 1 cm into the body, saved as OBJ
+    q = closest_points(rig.vertices, rig.faces, coarse_shirt.vertices, 0.5)
+    sunk = coarse_shirt.vertices - 0.02 * q.normal.astype(np.float32)
+    path = tmp_path / "sunk.obj"
+    trimesh.Trimesh(sunk, coarse_shirt.faces, process=False).export(path)
+    user = make_garment(rig, GarmentParams(spec=GarmentSpec(source=str(path))), source=str(path))
+    assert user.name == "sunk.obj" and len(user.vertices) == len(coarse_shirt.vertices)
+    assert (closest_points(rig.vertices, rig.faces, user.vertices, 0.5).signed > 0.005).all()

@@ -166,18 +166,25 @@ def build(ctx: Context) -> bool:
 
 
 def flags(ctx: Context) -> list[str]:
-    """Frames that failed a quality check (penetration, stretch, energy spike)."""
+    """Frames that failed a quality check (penetration, stretch, energy spike), and where the
+    simulation will be recomputed from (an edit at frame t invalidates every frame after it)."""
     o = ctx.outputs[STAGE]
+    notes = []
+    done = [f for f in o["frames"] if o["states"][f].node in ctx.result.digests]
+    todo = [f for f in o["frames"] if o["states"][f].node not in ctx.result.digests]
+    if done and todo:
+        notes.append(f"cloth: the simulation runs again from frame {todo[0]} on ({len(todo)} frame(s)): each simulated "
+                     f"frame depends on every frame before it; {len(done)} earlier frame(s) are reused")
     bad = []
     for f, ref in sorted(o["states"].items()):
         if ref.node in ctx.result.digests:
             s: ClothState = ctx.read(ref, ClothState)
             if s.flagged:
                 bad.append(f"{f} ({s.flagged})")
-    if not bad:
-        return []
-    shown = ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")
-    return [f"cloth: {len(bad)} frame(s) failed a quality check: {shown}"]
+    if bad:
+        shown = ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")
+        notes.append(f"cloth: {len(bad)} frame(s) failed a quality check: {shown}")
+    return notes
 
 
 def export(ctx: Context, out_dir: Path) -> list[Path]:

@@ -29,10 +29,20 @@ class Closest:
 _KERNEL = None
 
 
+def quiet_warp() -> None:
+    """Keep warp's per-module load timings (INFO) out of the pipeline's output."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = max(int(wp.config.log_level), int(wp.LOG_WARNING))
+
+
 def _kernel():
     global _KERNEL
     if _KERNEL is None:
         import warp as wp
+
+        quiet_warp()
 
         @wp.kernel
         def closest(mesh: wp.uint64, pts: wp.array(dtype=wp.vec3), radius: float, idx: wp.array(dtype=wp.int32),
@@ -76,11 +86,21 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
     if len(p) == 0:
         z = np.zeros((0, 3))
         return Closest(z, np.zeros(0), z, np.zeros(0, np.int64))
-    kern = _kernel()
     dev = "cpu"
     wv = wp.array(v, dtype=wp.vec3, device=dev)
     wi = wp.array(f.ravel(), dtype=wp.int32, device=dev)
-    mesh = wp.Mesh(points=wv, indices=wi)
+    return query_mesh(wp.Mesh(points=wv, indices=wi), p, radius)
+
+
+def query_mesh(mesh, points: np.ndarray, radius: float = 1.0) -> Closest:
+    """`closest_points` against an existing warp Mesh (e.g. the simulator's body, refitted
+    every substep): points (P, 3)."""
+    import warp as wp
+
+    kern = _kernel()
+    dev = "cpu"
+    p = np.ascontiguousarray(points, np.float32)
+    wv, wi = mesh.points, mesh.indices
     n = len(p)
     out_p = wp.zeros(n, dtype=wp.vec3, device=dev)
     out_s = wp.zeros(n, dtype=float, device=dev)
@@ -92,4 +112,4 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
                    out_n.numpy().astype(np.float64), out_f.numpy().astype(np.int64))
 
 
-__all__ = ["Closest", "closest_points"]
+__all__ = ["Closest", "closest_points", "query_mesh", "quiet_warp"]

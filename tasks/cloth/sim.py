@@ -30,7 +30,7 @@ from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.rig import Poser, Rig
 from tasks.cloth.garment import Garment
-from tasks.cloth.query import closest_points
+from tasks.cloth.query import closest_points, query_mesh, quiet_warp
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,9 @@ class SimParams(TaskParams):
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
         "radii force the skin's own skinning stretch onto the cloth when the arms rise; 0: off)"))
     tether_loose: float = Field(default=1.5, ge=0, description="the radius grows by this much per metre the vertex stood off the skin at rest (a skirt swings)")
+    push_gap: float | None = Field(default=0.002, ge=0, description=(
+        "after each substep, garment vertices the solver left inside the body are put back on the skin this far out [m], "
+        "their velocity into the skin removed (None: off)"))
     air_damping: float = Field(default=0.0, ge=0, description="velocity damping per second while draping (0: none)")
     # quality thresholds
     max_inside_frac: float = Field(default=0.01, ge=0, le=1, description="a frame with more garment vertices inside the body is flagged")
@@ -119,7 +122,7 @@ class _Sim:
         import newton
         import warp as wp
 
-        wp.config.quiet = True
+        quiet_warp()
         m = garment.material
         b = newton.ModelBuilder(up_axis=newton.Axis.Z)
         b.add_cloth_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
@@ -153,6 +156,7 @@ class _Sim:
         self.radius = params.tether_radius + params.tether_loose * self.offset
         self.body_faces = np.asarray(body_faces, np.int64)
         self.tethers = params.tether_radius > 0
+        self.push_gap = params.push_gap
         e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
         e = np.unique(np.sort(e, axis=1), axis=0)
         self.dir_edges = np.concatenate([e, e[:, ::-1]]).astype(np.int64)
@@ -258,14 +262,21 @@ class _Sim:
             self.s0.clear_forces()
             self.solver.step(self.s0, self.s1, self.control, self.contacts, dt)
             self.s0, self.s1 = self.s1, self.s0
-            if self.tethers or damping > 0 or self.sag_limit is not None:
-                q = self.s0.particle_q.numpy().astype(np.float64)
-                qd = self.s0.particle_qd.numpy().astype(np.float64)
-                q2 = self.hold_up(q)
-                q2 = self.tether(q2, anc0 + float(a) * (anc1 - anc0)) if self.tethers else q2
-                qd = (qd + (q2 - q) / dt) * max(0.0, 1.0 - damping * dt)
-                self.s0.particle_q.assign(q2.astype(np.float32))
-                self.s0.particle_qd.assign(qd.astype(np.float32))
+            q = self.s0.particle_q.numpy().astype(np.float64)
+            qd = self.s0.particle_qd.numpy().astype(np.float64)
+            q2 = self.hold_up(q)
+            q2 = self.tether(q2, anc0 + float(a) * (anc1 - anc0)) if self.tethers else q2
+            qd = (qd + (q2 - q) / dt) * max(0.0, 1.0 - damping * dt)
+            if self.push_gap is not None:  # vertices the solver left inside the body (pinched in an armpit) put back
+                c = query_mesh(self.wmesh, q2, radius=0.05)
+                inside = (c.face >= 0) & (c.signed < 0)
+                if inside.any():
+                    nrm = c.normal[inside]
+                    q2[inside] = c.point[inside] + self.push_gap * nrm
+                    vn = np.einsum("ij,ij->i", qd[inside] - vel[inside_body(c, inside, self.body_faces)], nrm)
+                    qd[inside] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
+            self.s0.particle_q.assign(q2.astype(np.float32))
+            self.s0.particle_qd.assign(qd.astype(np.float32))
         xo = self.s0.particle_q.numpy().astype(np.float32)
         vo = self.s0.particle_qd.numpy().astype(np.float32)
         top = float(np.sqrt((vo.astype(np.float64) ** 2).sum(1).max())) if len(vo) else 0.0
@@ -291,7 +302,7 @@ class ClothEngine:
         for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(garment.material.model_dump_json().encode())
-        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band"}).encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap"}).encode())
         key = h.hexdigest()
         if key not in self._sims:
             if len(self._sims) >= 2:  # a worker seldom alternates between more garments
@@ -302,8 +313,15 @@ class ClothEngine:
 
 def load_cloth_engine(config: EngineConfig) -> ClothEngine:
     __import__("newton")  # fail here, at the worker's start, when it is missing
+    quiet_warp()
 
     return ClothEngine(config)
+
+
+def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """For the query hits selected by `inside`, the first vertex of each closest body face
+    (its velocity stands for the skin's there)."""
+    return faces[c.face[inside], 0]
 
 
 def _barycentric(tri: np.ndarray, p: np.ndarray) -> np.ndarray:
