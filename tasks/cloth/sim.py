@@ -241,8 +241,9 @@ class _Sim:
     def advance(self, x: np.ndarray, v: np.ndarray, body0: np.ndarray, body1: np.ndarray, duration: float,
                 substeps: int, damping: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
         """Simulate `duration` [s] in `substeps` steps while the body goes from body0 to body1
-        (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and the largest
-        speed seen [m/s]."""
+        (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and its fastest
+        vertex's speed at the end [m/s]. After every solver step: the top-down sag limiter, the
+        motion constraints, then vertices left inside the body put back on the skin."""
         import warp as wp
 
         self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
@@ -319,8 +320,8 @@ def load_cloth_engine(config: EngineConfig) -> ClothEngine:
 
 
 def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """For the query hits selected by `inside`, the first vertex of each closest body face
-    (its velocity stands for the skin's there)."""
+    """The body vertex whose velocity stands for the skin's under each garment vertex that
+    `inside` selects: the first corner of its closest body face (c: a Closest)."""
     return faces[c.face[inside], 0]
 
 
