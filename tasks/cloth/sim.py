@@ -18,6 +18,7 @@ result depends only on its inputs (checked bit for bit in the tests).
 from __future__ import annotations
 
 import hashlib
+import math
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -40,7 +41,10 @@ class SimParams(TaskParams):
 
     frame: int = Field(default=0, description="the frame this node simulates (bookkeeping; in the key)")
     fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate [1/s]")
-    substeps: int = Field(default=10, ge=1, le=100, description="solver steps per frame (FACTS: 5 let a tube slide off the body)")
+    substeps: int = Field(default=10, ge=1, le=1000, description="solver steps per frame at least (5 let a tube slide off the body)")
+    max_substep_s: float = Field(default=0.004, gt=0, description=(
+        "no solver step is longer than this [s]: footage below 25 fps gets more substeps per frame (at 2.5 fps a "
+        "T-shirt tore with 10)"))
     iterations: int = Field(default=8, ge=1, le=100, description="VBD iterations per substep (each ~13 ms for 5,700 vertices on one core; 6 let the drape into a pose with the arms down tear the armpits)")
     contact_ke: float = Field(default=1.0e5, gt=0, description="cloth-body contact stiffness [N/m]")
     contact_kd: float = Field(default=1.0e-2, ge=0, description="cloth-body contact damping")
@@ -411,6 +415,11 @@ class DrapeParams(TaskParams):
     settle_frames: int = Field(default=25, ge=1, le=500, description="frames in the rest pose, then as many blending into frame 0's pose")
 
 
+def substeps_for(params: SimParams) -> int:
+    """Solver steps per frame: `substeps`, or more so that none is longer than `max_substep_s`."""
+    return max(params.substeps, math.ceil(1.0 / (params.fps * params.max_substep_s) - 1e-9))
+
+
 def _slerp_pose(rotvecs: np.ndarray, a: float) -> np.ndarray:
     """A fraction `a` of each joint's rotation (rest -> pose), per joint about its own axis."""
     return np.asarray(rotvecs, np.float64) * a
@@ -435,7 +444,7 @@ def drape(garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, par
     v = np.zeros_like(x)
     # the body is placed where its rest pose stands relative to frame 0's root
     for _ in range(params.settle_frames):
-        x, v, _s = sim.advance(x, v, rest, rest, dt, p.substeps, damping=2.0)
+        x, v, _s = sim.advance(x, v, rest, rest, dt, substeps_for(p), damping=2.0)
     prev = rest
     target = np.asarray(first.vertices, np.float32)
     posed_first = poser.full(np.asarray(first.root_translation, np.float64), np.asarray(first.rotvecs, np.float64))
@@ -444,10 +453,10 @@ def drape(garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, par
         s = 0.5 - 0.5 * np.cos(np.pi * a)  # ease in and out
         root = np.asarray(first.root_translation, np.float64) * s
         body = poser.full(root, _slerp_pose(first.rotvecs, s)) + s * (target - posed_first)
-        x, v, _s = sim.advance(x, v, prev, body, dt, p.substeps, damping=1.0)
+        x, v, _s = sim.advance(x, v, prev, body, dt, substeps_for(p), damping=1.0)
         prev = body
     for _ in range(3):  # let it come to rest on the first frame's body
-        x, v, speed = sim.advance(x, v, prev, target, dt, p.substeps, damping=2.0)
+        x, v, speed = sim.advance(x, v, prev, target, dt, substeps_for(p), damping=2.0)
         prev = target
     return assess(garment, x, v, target, rig.faces, -1, None, speed, p)
 
@@ -464,7 +473,7 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
     if state.positions.shape != garment.vertices.shape:
         raise InputError(f"simulate_frame: the state has {state.positions.shape} positions, the garment {garment.vertices.shape}")
     sim = engine.sim(garment, rig, params)
-    x, v, speed = sim.advance(state.positions, state.velocities, b0, b1, 1.0 / params.fps, params.substeps, params.air_damping)
+    x, v, speed = sim.advance(state.positions, state.velocities, b0, b1, 1.0 / params.fps, substeps_for(params), params.air_damping)
     return assess(garment, x, v, b1, rig.faces, params.frame, state.kinetic, speed, params)
 
 
