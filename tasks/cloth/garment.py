@@ -73,7 +73,8 @@ _KINDS: dict[str, dict[str, float]] = {
 }
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals of the mesh (v (V, 3), f (F, 3)); 0 for an unused vertex."""
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
     n = np.zeros_like(v)
     for k in range(3):
@@ -255,7 +256,7 @@ def procedural_garment(rig: Rig, kind: str, ease: float, subdivide: int = 1, smo
     faces = _largest_component(faces)
     kept = np.zeros(len(v), bool)
     kept[faces.ravel()] = True
-    normals = _vertex_normals(v, faces_all)
+    normals = vertex_normals(v, faces_all)
     v = _snap_boundary(v, faces_all, kept, field) + ease * normals
     used = np.unique(faces)
     remap = np.full(len(v), -1)
@@ -431,5 +432,5 @@ def make_garment(rig: Rig, params: GarmentParams, source: str | None = None) -> 
     return Garment(name=name, vertices=v.astype(np.float32), faces=f.astype(np.int32), uv=uv, uv_faces=uvf, material=spec.material)
 
 
-__all__ = ["Garment", "GarmentParams", "boundary_loops", "check_garment", "cylindrical_uv", "load_user_mesh", "make_garment",
+__all__ = ["Garment", "GarmentParams", "boundary_loops", "vertex_normals", "check_garment", "cylindrical_uv", "load_user_mesh", "make_garment",
            "newton_shirt_mesh", "place_shirt", "procedural_garment", "push_out", "truth_rig", "TruthRigParams"]

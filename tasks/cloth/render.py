@@ -28,8 +28,8 @@ from schemas.task import task
 from schemas.garment import Material
 from tasks.body.rig import Rig
 from tasks.camera import Camera
-from tasks.cloth.garment import Garment
-from tasks.cloth.sim import ClothState, PosedBody, _vertex_normals
+from tasks.cloth.garment import Garment, vertex_normals
+from tasks.cloth.sim import ClothState, PosedBody
 from tasks.light.illum import Lights
 from tasks.render.color import linear_to_srgb8
 from tasks.synth.recipes import SequencePlan
@@ -142,7 +142,7 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
         raise InputError(f"render_garment: the body has {bv.shape} vertices, the rig {rig.vertices.shape}")
     view = _view(camera, i, params.scale)
     W, H = view.width, view.height
-    gn = _vertex_normals(x.astype(np.float64), garment.faces).astype(np.float32)
+    gn = vertex_normals(x.astype(np.float64), garment.faces).astype(np.float32)
     gn[~(np.abs(gn).sum(1) > 0.5)] = (0.0, 0.0, 1.0)  # a vertex of no triangle with area
     body_mesh = Mesh(bv, rig.faces, albedo=np.zeros_like(bv))
     cloth = Mesh(x, garment.faces, normals=gn, albedo=np.zeros_like(x))
@@ -232,7 +232,7 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
         shade_b = np.ones(n, np.float32)
         bi = np.nonzero(hit_b)[0]
         if bi.size and lit_list:
-            bn = _vertex_normals(bv.astype(np.float64), rig.faces).astype(np.float32)
+            bn = vertex_normals(bv.astype(np.float64), rig.faces).astype(np.float32)
             f = rig.faces[g["prim"][bi]]
             uu, vv = g["u"][bi, None], g["v"][bi, None]
             nb = bn[f[:, 0]] * (1 - uu - vv) + bn[f[:, 1]] * uu + bn[f[:, 2]] * vv

@@ -30,7 +30,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.rig import Poser, Rig
-from tasks.cloth.garment import Garment
+from tasks.cloth.garment import Garment, vertex_normals
 from tasks.cloth.query import closest_points, query_mesh, quiet_warp
 
 log = logging.getLogger(__name__)
@@ -210,7 +210,7 @@ class _Sim:
         """(N, 3) float64: where each garment vertex sits on the body `body` (V, 3) as it sat on
         the rest body (same barycentric point, same offset along the skin's normal)."""
         b = np.asarray(body, np.float64)
-        n = _vertex_normals(b, self.body_faces)
+        n = vertex_normals(b, self.body_faces)
         t = self.tri
         p = np.einsum("nk,nkd->nd", self.bary, b[t])
         nn = np.einsum("nk,nkd->nd", self.bary, n[t])
@@ -339,14 +339,6 @@ def _barycentric(tri: np.ndarray, p: np.ndarray) -> np.ndarray:
     v = (d11 * d20 - d01 * d21) / den
     w = (d00 * d21 - d01 * d20) / den
     return np.column_stack([1.0 - v - w, v, w])
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 # --------------------------------------------------------------------------------------
