@@ -256,13 +256,20 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
         m = evaluate(seq, st, r, stage="cloth")
     assert m["frames"] == 4 and m["geometry_truth"] and m["penetration_frac_max"] <= 0.01 and m["explosions"] == 0
     assert m["sim_s_per_frame"] > 0 and m["render_s_per_frame"] > 0
-    # a new colour re-renders the layers and reuses every simulated frame
-    blue = cloth.model_copy(update={"garment": GarmentSpec(source="tshirt", material=Material(color=(0.1, 0.1, 0.6)))})
+    # a new look (a striped texture) re-renders the layers and reuses every simulated frame
+    import cv2
+
+    stripes = np.zeros((64, 64, 3), np.uint8)
+    stripes[:, ::8] = 255
+    cv2.imwrite(str(tmp_path / "stripes.png"), stripes)
+    look = Material(color=(0.1, 0.1, 0.6), texture="stripes.png")
+    blue = cloth.model_copy(update={"garment": GarmentSpec(source="tshirt", material=look)})
     seq2 = dataclasses.replace(base, spec=base.spec.model_copy(update={"cloth": blue}))
     with Runner(st, scheduler="sync") as r:
         ctx2, _ = augment(seq2, st, r, out_dir=None)
     ran = set(ctx2.result.ran)
-    assert any("/layer/" in n for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
+    assert any("/layer/" in n for n in ran) and "cloth/texture" in ran
+    assert not any(n.startswith(("synth/", "segment/", "cloth/sim/", "cloth/drape", "cloth/garment")) for n in ran)
 
 
 @pytest.mark.body

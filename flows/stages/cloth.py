@@ -84,14 +84,14 @@ def garment_node(ctx: Context, rig: Out, tag: str) -> Node:
                         params=GarmentParams(spec=mech)))
 
 
-def texture_node(ctx: Context) -> Out | None:
+def texture_node(ctx: Context, tag: str) -> Out | None:
     tex = ctx.seq.spec.cloth.garment.material.texture
     if tex is None:
         return None
     path = ctx.seq.spec.resolve(tex, ctx.seq.base_dir)
     if not path.is_file():
         raise InputError(f"sequence {ctx.seq.name!r}: cloth.garment.material.texture {tex!r}: {path} does not exist")
-    n = ctx.add(Node("cloth/texture", load_texture, STAGE, files={"image": FileInput(path=str(path), digest=file_digest(path))},
+    n = ctx.add(Node(f"cloth/{tag}texture", load_texture, STAGE, files={"image": FileInput(path=str(path), digest=file_digest(path))},
                      params=TextureParams()))
     return Out(n.id)
 
@@ -124,7 +124,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         prev = f
     layers: dict[int, Out] = {}
     camera = ing["camera"]
-    texture = texture_node(ctx)
+    texture = texture_node(ctx, tag)
     for k, f in enumerate(frames):
         inputs = {"state": states[f], "garment": g, "body": bodies[f], "rig": rig, "lights": lights[f], "camera": camera}
         if k:
