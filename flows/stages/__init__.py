@@ -70,5 +70,14 @@ class Context:
         hint = typing.get_type_hints(node.task).get("return", Any)
         return decode(self.store.read(self.result.digests[node_id][output]), hint)
 
+    def wall_s(self, refs: list[Out]) -> list[float]:
+        """Seconds each node took when it was computed (0 where its manifest is unknown)."""
+        out = []
+        for r in refs:
+            key = self.result.keys.get(r.node)
+            m = self.store.manifest(key) if key else None
+            out.append(m.wall_s if m is not None else 0.0)
+        return out
+
     def read(self, ref: Out, target: Any = Any) -> Any:
         return decode(self.store.read(self.result.digests[ref.node][ref.output]), target)

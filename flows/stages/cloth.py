@@ -212,21 +212,12 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     return [d / "garment.ply", d / "garment_first.ply", d / "quality.json", sheet]
 
 
-def _wall(ctx: Context, refs: list[Out]) -> list[float]:
-    out = []
-    for r in refs:
-        key = ctx.result.keys.get(r.node)
-        m = ctx.store.manifest(key) if key else None
-        out.append(m.wall_s if m is not None else 0.0)
-    return out
-
-
 def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     frames = o["frames"]
     states = [ctx.read(o["states"][f], ClothState) for f in frames]
     g: Garment = ctx.read(o["garment"], Garment)
-    sim_s = _wall(ctx, [o["states"][f] for f in frames[1:]])
-    render_s = _wall(ctx, [o["layers"][f] for f in frames])
+    sim_s = ctx.wall_s([o["states"][f] for f in frames[1:]])
+    render_s = ctx.wall_s([o["layers"][f] for f in frames])
     inside = np.array([s.inside_frac for s in states])
     stretch = np.array([s.stretch_max for s in states])
     return {
@@ -243,7 +234,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "frames_over_1pct_inside": int((inside > 0.01).sum()),
         "frames_over_15pct_stretch": int((stretch > 0.15).sum()),
         "kinetic_max_j": round(float(max(s.kinetic for s in states)), 6),
-        "drape_s": round(sum(_wall(ctx, [o["drape"]])), 3),
+        "drape_s": round(sum(ctx.wall_s([o["drape"]])), 3),
         "sim_s_per_frame": round(float(np.mean(sim_s)), 4) if sim_s else 0.0,
         "render_s_per_frame": round(float(np.mean(render_s)), 4) if render_s else 0.0,
     }

@@ -194,16 +194,6 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     return paths
 
 
-def _wall(ctx: Context, refs: list[Out]) -> list[float]:
-    """Seconds each node took when it was computed (0 where its manifest is unknown)."""
-    out = []
-    for r in refs:
-        key = ctx.result.keys.get(r.node)
-        m = ctx.store.manifest(key) if key else None
-        out.append(m.wall_s if m is not None else 0.0)
-    return out
-
-
 def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     from tasks.light.illum import dominant_direction
     from tasks.light.relight import true_dominant, unwrap_azimuth
@@ -216,8 +206,8 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
     # a frame's work: its samples and its light solve in every round (the final solve is a cached one)
-    per_frame = np.sum([_wall(ctx, [o["samples"][f] for f in frames])]
-                       + [_wall(ctx, [r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
+    per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames])]
+                       + [ctx.wall_s([r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
     chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
         "frames": len(frames),
@@ -232,7 +222,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "relit_psnr_db": round(float(np.mean(relit)), 3) if relit else 0.0,
         "relit_frames": len(relit),
         "s_per_frame": round(float(np.mean(per_frame)), 4) if len(per_frame) else 0.0,
-        "albedo_s": round(sum(_wall(ctx, o["rounds"])), 3),
+        "albedo_s": round(sum(ctx.wall_s(o["rounds"])), 3),
     }
     synth = ctx.outputs.get("synth")
     if synth is None:
