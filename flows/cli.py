@@ -70,6 +70,22 @@ def _sequence(name: str | None, video: Path | None, seq_dir: Path | None) -> seq
     return seqs.load(name, seq_dir)
 
 
+def _with_garment(sequence: seqs.Sequence, garment: str) -> seqs.Sequence:
+    """The sequence with its garment replaced (a built-in name, or a mesh path from here)."""
+    import dataclasses
+
+    from schemas.garment import BUILTIN_GARMENTS
+
+    spec = sequence.spec
+    if garment not in BUILTIN_GARMENTS:
+        path = Path(garment).expanduser()
+        if not path.is_file():
+            _fail(f"--garment {garment!r} is neither a built-in ({', '.join(BUILTIN_GARMENTS)}) nor a file", 2)
+        garment = str(path.resolve())
+    cloth = spec.cloth.model_copy(update={"garment": spec.cloth.garment.model_copy(update={"source": garment})})
+    return dataclasses.replace(sequence, spec=spec.model_copy(update={"cloth": cloth}))
+
+
 def _store(root: str, *, write: bool) -> Store:
     store = Store(root)
     if write:
@@ -113,16 +129,19 @@ def augment(
     workers: WorkersOpt = None,
     sequences: SeqDirOpt = None,
     quiet: QuietOpt = False,
+    garment: Annotated[str | None, typer.Option("--garment", help="the garment: a built-in (`reclothe garments`) or a mesh file; overrides the spec's")] = None,
 ) -> None:
     """Run the pipeline on a sequence; results go to OUT/SEQ/, intermediate arrays to the store.
 
-    Example: [bold]reclothe augment yoga[/]  ·  [bold]reclothe augment --video clip.mp4 --workers 2[/]
+    Example: [bold]reclothe augment yoga[/]  ·  [bold]reclothe augment --video clip.mp4 --garment tshirt --workers 2[/]
     ·  [bold]reclothe augment yoga --scheduler tcp://127.0.0.1:8786[/]
     """
 
     def go() -> None:
         _check_stage(stage)
         sequence = _sequence(seq, video, sequences)
+        if garment is not None:
+            sequence = _with_garment(sequence, garment)
         st = _store(store, write=True)
         progress = None if quiet else RichProgress(err, label=sequence.name)
         with _runner(st, scheduler, workers, quiet) as runner:
@@ -208,16 +227,21 @@ edit_app = typer.Typer(help="Add or replace keyframe edits in sequences/SEQ.edit
 app.add_typer(edit_app, name="edit")
 
 
-def _save_edit(sequence, kind: str, edit) -> None:
-    """Add `edit` to the sequence's edits file, atomically (never a half-written file)."""
+def _write_edits(sequence, edits) -> None:
+    """Write the sequence's edits file atomically (never a half-written file)."""
     from schemas.yamlio import dump_yaml
 
     path = sequence.edits_path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".yaml.part")
-    tmp.write_text(dump_yaml(sequence.edits.with_edit(kind, edit)))
+    tmp.write_text(dump_yaml(edits))
     tmp.replace(path)
-    out_console.print(f"{kind.split('_')[0]} keyframe at frame {edit.frame} saved in {path}")
+
+
+def _save_edit(sequence, kind: str, edit) -> None:
+    """Add `edit` to the sequence's edits file (replacing one of its kind at its frame)."""
+    _write_edits(sequence, sequence.edits.with_edit(kind, edit))
+    out_console.print(f"{kind.split('_')[0]} keyframe at frame {edit.frame} saved in {sequence.edits_path}")
 
 
 def _parse_rect(text: str) -> tuple[int, int, int, int]:
@@ -304,6 +328,83 @@ def edit_pose(
         except ValueError as exc:
             _fail(str(exc), 2)
         _save_edit(sequence, "pose_keyframes", edit)
+
+    _guard(go)
+
+
+def _parse_points(text: str, what: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        _fail(f"{what} must be x0,y0,x1,y1 (start and end points in pixels), got {text!r}", 2)
+    return (x0, y0), (x1, y1)
+
+
+@edit_app.command("fit")
+def edit_fit(
+    seq: Annotated[str, typer.Argument(help="sequence name")],
+    frame: Annotated[int, typer.Option("--frame", min=0, help="source frame number")],
+    remove: Annotated[bool, typer.Option("--remove", help="drop the fit keyframe at this frame instead")] = False,
+    sequences: SeqDirOpt = None,
+) -> None:
+    """Mark a frame where the garment sits right on the actor: the motion correction tracks the
+    actor from there (out/SEQ/composite/alignment_sheet.png shows the fit). Once any is given,
+    the automatic choice is off.
+
+    Example: [bold]reclothe edit fit yoga --frame 120[/]
+    """
+
+    def go() -> None:
+        from schemas.edits import FitKeyframe
+
+        sequence = seqs.load(seq, sequences)
+        if remove:
+            kept = [k for k in sequence.edits.fit_keyframes if k.frame != frame]
+            if len(kept) == len(sequence.edits.fit_keyframes):
+                _fail(f"{seq!r} has no fit keyframe at frame {frame}", 2)
+            _write_edits(sequence, sequence.edits.model_copy(update={"fit_keyframes": kept}))
+            out_console.print(f"fit keyframe at frame {frame} removed from {sequence.edits_path}")
+            return
+        _save_edit(sequence, "fit_keyframes", FitKeyframe(frame=frame))
+
+    _guard(go)
+
+
+@edit_app.command("contour")
+def edit_contour(
+    seq: Annotated[str, typer.Argument(help="sequence name")],
+    frame: Annotated[int, typer.Option("--frame", min=0, help="source frame number")],
+    garment: Annotated[str, typer.Option("--garment", help="x0,y0,x1,y1: start and end of the segment on the garment's outline [px]")],
+    actor: Annotated[str, typer.Option("--actor", help="x0,y0,x1,y1: the matching start and end on the actor's outline [px]")],
+    index: Annotated[int | None, typer.Option("--index", min=0, help="replace the frame's index-th pair (0-based) instead of adding one")] = None,
+    sequences: SeqDirOpt = None,
+) -> None:
+    """Match a stretch of the garment's outline to the actor's (thesis §6.2.3). The i-th pair of
+    a frame continues the i-th pair of the previous frame that has one: their points are
+    interpolated in between and snapped to each frame's contours.
+
+    Example: [bold]reclothe edit contour yoga --frame 40 --garment 900,420,910,560 --actor 890,418,896,562[/]
+    """
+
+    def go() -> None:
+        from schemas.edits import ContourPair
+
+        sequence = seqs.load(seq, sequences)
+        try:
+            pair = ContourPair(frame=frame, garment=_parse_points(garment, "--garment"), actor=_parse_points(actor, "--actor"))
+        except ValueError as exc:
+            _fail(str(exc), 2)
+        pairs = list(sequence.edits.contour_pairs)
+        here = [i for i, p in enumerate(pairs) if p.frame == frame]
+        if index is not None:
+            if index >= len(here):
+                _fail(f"frame {frame} of {seq!r} has {len(here)} contour pair(s); --index {index} does not exist", 2)
+            pairs[here[index]] = pair
+        else:
+            pairs.append(pair)
+        _write_edits(sequence, sequence.edits.model_copy(update={"contour_pairs": pairs}))
+        n = index if index is not None else len(here)
+        out_console.print(f"contour pair {n} at frame {frame} saved in {sequence.edits_path}")
 
     _guard(go)
 

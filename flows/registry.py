@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from flows.stages import Context, body, cloth, ingest, light, markers, segment, synth
+from flows.stages import Context, body, cloth, composite, ingest, light, markers, segment, synth
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,9 @@ STAGES: tuple[Stage, ...] = (
     Stage("cloth", "garment on the body at rest, draped, simulated with newton VBD frame by frame (an edit at frame t "
           "recomputes the simulation from t on), rendered under the recovered lights",
           cloth.build, cloth.export, cloth.metrics, cloth.flags),
+    Stage("composite", "garment aligned to the actor (flow trajectories from fit keyframes, silhouette warp) and composited; "
+          "augmented.mp4, side_by_side.mp4, report",
+          composite.build, composite.export, composite.metrics, composite.flags),
 )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -256,6 +257,30 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
         m = evaluate(seq, st, r, stage="cloth")
     assert m["frames"] == 4 and m["geometry_truth"] and m["penetration_frac_max"] <= 0.01 and m["explosions"] == 0
     assert m["sim_s_per_frame"] > 0 and m["render_s_per_frame"] > 0
+    # the composite stage ran after it: the video, the layers, the report
+    out = tmp_path / "out"
+    assert all((out / f).stat().st_size > 0 for f in ("augmented.mp4", "side_by_side.mp4", "report.json", "report.md",
+                                                      "composite/composite_sheet.png", "composite/alignment_sheet.png"))
+    assert len(list((out / "layers" / "garment").glob("*.png"))) == 4 and len(list((out / "layers" / "mask").glob("*.png"))) == 4
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 4 and rep["edited_frames"] == {"pose": 0, "warp": 0, "mask": 0} and rep["fit_keyframes"]["automatic"]
+    assert rep["processing_cpu_min"]["cloth"] > 0 and "cloth" in rep["metrics"] and "composite" in rep["metrics"]
+    with Runner(st, scheduler="sync") as r:
+        mc = evaluate(seq, st, r, stage="composite")
+    # on the true body the garment already sits on the actor: the reference is the composite itself
+    assert mc["psnr_db"] > 40 and mc["ssim"] > 0.99 and mc["frames"] == 4 and "jitter_px_after" in mc
+    # a fit keyframe edit recomputes the composite's chains and frames, nothing upstream
+    from schemas.edits import Edits, FitKeyframe
+
+    seq3 = dataclasses.replace(seq, edits=Edits(fit_keyframes=[FitKeyframe(frame=3)]))
+    with Runner(st, scheduler="sync") as r:
+        ctx3, _ = augment(seq3, st, r, out_dir=None)
+    ran3 = set(ctx3.result.ran)
+    assert "composite/seed/000003" in ran3 and all(n.startswith("composite/") for n in ran3)
+    assert not any(n.startswith("composite/flow/") for n in ran3)  # the video's flow does not change
+    with pytest.raises(InputError, match="fit keyframe at frame 9: frame 9 of .* has no simulated garment"):
+        with Runner(st, scheduler="sync") as r:
+            augment(dataclasses.replace(seq, edits=Edits(fit_keyframes=[FitKeyframe(frame=9)])), st, r, out_dir=None)
     # a new look (a striped texture) re-renders the layers and reuses every simulated frame
     import cv2
 

@@ -58,17 +58,35 @@ class Context:
         if node_id not in self.result.digests:
             if self.mode == "run":
                 self.runner.run(self.graph, [node_id], known=self.result, progress=self.progress)
-            else:
-                if any(d.node not in self.result.digests for d in node.deps()):
-                    return None
-                key = self.runner.key_of(node, self.result.digests)
-                ref = self.store.lookup(key)
-                if ref is None:
-                    return None
-                self.result.keys[node_id] = key
-                self.result.digests[node_id] = ref.outputs
+            elif not self._key_cached(node_id):
+                return None
         hint = typing.get_type_hints(node.task).get("return", Any)
         return decode(self.store.read(self.result.digests[node_id][output]), hint)
+
+    def _key_cached(self, node_id: str) -> bool:
+        """Plan mode: key `node_id` and its ancestors (those not keyed yet) from the store's
+        cache, upstream first; False when one of them is not cached."""
+        order: list[str] = []
+        seen: set[str] = set()
+        stack = [(node_id, False)]
+        while stack:  # iterative post-order: simulation chains are hundreds of nodes deep
+            nid, done = stack.pop()
+            if done:
+                order.append(nid)
+                continue
+            if nid in seen or nid in self.result.digests:
+                continue
+            seen.add(nid)
+            stack.append((nid, True))
+            stack.extend((d.node, False) for d in self.graph[nid].deps() if d.node not in self.result.digests)
+        for nid in order:
+            key = self.runner.key_of(self.graph[nid], self.result.digests)
+            ref = self.store.lookup(key)
+            if ref is None:
+                return False
+            self.result.keys[nid] = key
+            self.result.digests[nid] = ref.outputs
+        return True
 
     def wall_s(self, refs: list[Out]) -> list[float]:
         """Seconds each node took when it was computed (0 where its manifest is unknown)."""

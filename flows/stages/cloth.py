@@ -157,7 +157,8 @@ def build(ctx: Context) -> bool:
                               "`cloth: {geometry: truth}` in its spec")
         return False
     ctx.outputs[STAGE] = main
-    if ctx.evaluates(STAGE) and "synth" in ctx.outputs:  # both: separates reconstruction errors from simulation errors
+    # both: separates reconstruction errors from simulation errors (and gives the composite its reference)
+    if (ctx.evaluates(STAGE) or ctx.evaluates("composite")) and "synth" in ctx.outputs:
         other = "truth" if main["geometry"] == "fitted" else "fitted"
         alt = build_variant(ctx, other)
         if not isinstance(alt, str):

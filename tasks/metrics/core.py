@@ -133,14 +133,17 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, peak: flo
     return float("inf") if mse == 0 else 10 * np.log10(peak**2 / mse)
 
 
-def ssim(a: np.ndarray, b: np.ndarray) -> float:
+def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Mean SSIM (Wang et al. 2004: Gaussian window sigma 1.5, K1 0.01, K2 0.03) of grey or
-    RGB images, uint8 or float in [0, 1]; RGB is the mean over channels."""
+    RGB images, uint8 or float in [0, 1]; RGB is the mean over channels; with an (H, W) bool
+    `mask`, the mean of the SSIM map inside it."""
     _same_shape(a, b, "ssim")
     x = np.asarray(a, np.float64) / (255.0 if np.asarray(a).dtype == np.uint8 else 1.0)
     y = np.asarray(b, np.float64) / (255.0 if np.asarray(b).dtype == np.uint8 else 1.0)
+    if mask is not None and np.asarray(mask).shape != x.shape[:2]:
+        raise InputError(f"ssim: the mask is {np.asarray(mask).shape}, the images {x.shape[:2]}")
     if x.ndim == 3:
-        return float(np.mean([ssim(x[..., c], y[..., c]) for c in range(x.shape[2])]))
+        return float(np.mean([ssim(x[..., c], y[..., c], mask) for c in range(x.shape[2])]))
     c1, c2 = 0.01**2, 0.03**2
 
     def blur(z: np.ndarray) -> np.ndarray:
@@ -149,4 +152,7 @@ def ssim(a: np.ndarray, b: np.ndarray) -> float:
     mx, my = blur(x), blur(y)
     sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        return float(s[m].mean()) if m.any() else 1.0
     return float(s.mean())

@@ -1,0 +1,395 @@
+"""Composite stage (thesis §6.2.2–6.3): the garment layer aligned to the actor in image space
+and composited into the video.
+
+Per frame: DIS flow with the previous frame (parallel) -> fit keyframes (the user's, or one per
+window where the body's silhouette fits best) -> tracks seeded at each keyframe and moved
+along the flow, forward to the next keyframe and backward to the previous (short chains,
+parallel) -> one warp per frame (motion correction from the two keyframes' tracks, silhouette
+warp, composed) -> the composite. An edit touches: a fit keyframe, the chains on both sides
+of it; a contour segment, the warps of its frames; a pose edit, everything from the frames
+it changes on (the simulation runs on from there).
+
+Outputs in out/SEQ/: augmented.mp4, side_by_side.mp4, layers/ (garment RGBA and actor mask
+PNGs per frame), composite/ (contact sheet, alignment sheet), report.json and report.md
+(thesis Table 6.1's columns, every stage's metrics).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flows.codec import decode
+from flows.graph import Node, Out
+from flows.media import write_mp4, write_png
+from flows.stages import Context
+from schemas.errors import InputError
+from tasks.cloth.render import GarmentLayer
+from tasks.composite.composite import CompositeFrame, CompositeParams, composite, side_by_side
+from tasks.composite.score import AlignmentParams, JitterParams, ScoreParams, alignment_picture, garment_jitter, score_composite
+from tasks.warp.field import WarpField, WarpParams, warp_field
+from tasks.warp.flow import FlowParams, pair_flow
+from tasks.warp.keys import AgreementParams, KeyframeChoice, KeyframeParams, choose_keyframes, silhouette_agreement
+from tasks.warp.silhouette import interpolate_segments
+from tasks.warp.track import SeedParams, TrackParams, advance_tracks, seed_tracks
+
+STAGE = "composite"
+SHEET_FRAMES = 12
+HOW = ("fit keyframes: `reclothe edit fit SEQ --frame N` (where the garment sits right); contour segments: "
+       "`reclothe edit contour SEQ --frame N --garment x0,y0,x1,y1 --actor x0,y0,x1,y1`")
+
+
+def check_edits(ctx: Context, frames: list[int]) -> None:
+    """Every warp edit names a frame with a garment (errors name the edit)."""
+    have = set(frames)
+    span = f"frames {frames[0]}..{frames[-1]}"
+    for e in ctx.seq.edits.fit_keyframes:
+        if e.frame not in have:
+            raise InputError(f"fit keyframe at frame {e.frame}: frame {e.frame} of {ctx.seq.name!r} has no simulated garment ({span})")
+    for c in ctx.seq.edits.contour_pairs:
+        if c.frame not in have:
+            raise InputError(f"contour pair at frame {c.frame}: frame {c.frame} of {ctx.seq.name!r} has no "
+                             f"simulated garment ({span})")
+
+
+def body_masks(ctx: Context, cloth: dict[str, Any]) -> dict[int, Out]:
+    if cloth["geometry"] == "truth":
+        return ctx.outputs["synth"]["masks"]
+    return ctx.outputs["body"]["silhouettes"]
+
+
+def build(ctx: Context) -> bool:
+    cl = ctx.outputs.get("cloth")
+    if cl is None:
+        ctx.blocked[STAGE] = f"the garment layers come from the cloth stage: {ctx.blocked.get('cloth', 'it has not been built')}"
+        return False
+    ing = ctx.outputs["ingest"]
+    masks: dict[int, Out] = ctx.outputs["segment"]["masks"]
+    frames: list[int] = [f for f in cl["frames"] if f in masks]
+    check_edits(ctx, frames)
+    bmask = body_masks(ctx, cl)
+    camera = ing["camera"]
+    user = tuple(sorted(e.frame for e in ctx.seq.edits.fit_keyframes))
+    scores = []
+    if not user:
+        for f in frames:
+            n = ctx.add(Node(f"{STAGE}/agreement/{f:06d}", silhouette_agreement, STAGE, inputs={"body_mask": bmask[f], "mask": masks[f]},
+                             params=AgreementParams(frame=f), frame=f))
+            scores.append(Out(n.id))
+    kn = ctx.add(Node(f"{STAGE}/keyframes", choose_keyframes, STAGE, inputs={"scores": scores},
+                      params=KeyframeParams(frames=tuple(frames), user=user)))
+    choice: KeyframeChoice | None = ctx.value(kn.id)
+    if choice is None:  # plan mode: the keyframes are not known yet
+        return False
+    keys = list(choice.frames)
+    # flow between consecutive frames
+    flows: dict[int, Out] = {}
+    for prev, f in zip(frames[:-1], frames[1:]):
+        n = ctx.add(Node(f"{STAGE}/flow/{f:06d}", pair_flow, STAGE,
+                         inputs={"before": ing["frames"][prev], "after": ing["frames"][f], "mask_before": masks[prev], "mask_after": masks[f]},
+                         params=FlowParams(frame=f, previous=prev), frame=f))
+        flows[f] = Out(n.id)
+    # tracks: seeded at each keyframe, forward to the next keyframe and backward to the previous
+    pos = {f: i for i, f in enumerate(frames)}
+    fw: dict[int, Out] = {}
+    bw: dict[int, Out] = {}
+    for i, k in enumerate(keys):
+        seed = ctx.add(Node(f"{STAGE}/seed/{k:06d}", seed_tracks, STAGE,
+                            inputs={"layer": cl["layers"][k], "state": cl["states"][k], "garment": cl["garment"], "mask": masks[k], "camera": camera},
+                            params=SeedParams(frame=k), frame=k))
+        fw[k] = bw[k] = Out(seed.id)
+        hi = pos[keys[i + 1]] if i + 1 < len(keys) else len(frames)
+        lo = pos[keys[i - 1]] if i else -1
+        prev = Out(seed.id)
+        for f in frames[pos[k] + 1:hi]:
+            n = ctx.add(Node(f"{STAGE}/track/{k:06d}/fw/{f:06d}", advance_tracks, STAGE,
+                             inputs={"tracks": prev, "flow": flows[f], "mask": masks[f]},
+                             params=TrackParams(frame=f, direction="forward"), frame=f))
+            prev = Out(n.id)
+            fw[f] = prev
+        prev = Out(seed.id)
+        for f in reversed(frames[lo + 1:pos[k]]):
+            nxt = frames[pos[f] + 1]
+            n = ctx.add(Node(f"{STAGE}/track/{k:06d}/bw/{f:06d}", advance_tracks, STAGE,
+                             inputs={"tracks": prev, "flow": flows[nxt], "mask": masks[f]},
+                             params=TrackParams(frame=f, direction="backward"), frame=f))
+            prev = Out(n.id)
+            bw[f] = prev
+    warps: dict[int, Out] = {}
+    comps: dict[int, Out] = {}
+    pairs = list(ctx.seq.edits.contour_pairs)
+    for f in frames:
+        inputs = {"layer": cl["layers"][f], "state": cl["states"][f], "garment": cl["garment"], "camera": camera,
+                  "frame": ing["frames"][f], "mask": masks[f], "body_mask": bmask[f]}
+        if f in fw:
+            inputs["before"] = fw[f]
+        if f in bw and f not in keys:
+            inputs["after"] = bw[f]
+        w = ctx.add(Node(f"{STAGE}/warp/{f:06d}", warp_field, STAGE, inputs=inputs,
+                         params=WarpParams(frame=f, segments=tuple(interpolate_segments(pairs, f))), frame=f))
+        warps[f] = Out(w.id)
+        c = ctx.add(Node(f"{STAGE}/frame/{f:06d}", composite, STAGE,
+                         inputs={"frame": ing["frames"][f], "layer": cl["layers"][f], "mask": masks[f], "warp": warps[f]},
+                         params=CompositeParams(frame=f), frame=f))
+        comps[f] = Out(c.id)
+    out: dict[str, Any] = {"frames": frames, "keyframes": keys, "automatic": not user, "keyframe_node": Out(kn.id),
+                           "flows": flows, "warps": warps, "composites": comps}
+    if ctx.evaluates(STAGE):
+        add_eval(ctx, cl, out)
+    ctx.outputs[STAGE] = out
+    return True
+
+
+def add_eval(ctx: Context, cl: dict[str, Any], out: dict[str, Any]) -> None:
+    """Scores of the composite: against the reference composite of the garment simulated on
+    the true body under the true lights (synthetic sequences), and the garment's jitter."""
+    ing = ctx.outputs["ingest"]
+    masks = ctx.outputs["segment"]["masks"]
+    frames = out["frames"]
+    truth = cl if cl["geometry"] == "truth" else cl.get("other")
+    scores: dict[int, Out] = {}
+    if truth is not None and truth["geometry"] == "truth":
+        tmasks = ctx.outputs["synth"]["masks"]
+        for f in frames:
+            if f not in truth["layers"]:
+                continue
+            r = ctx.add(Node(f"{STAGE}/reference/{f:06d}", composite, STAGE,
+                             inputs={"frame": ing["frames"][f], "layer": truth["layers"][f], "mask": tmasks[f]},
+                             params=CompositeParams(frame=f), frame=f))
+            s = ctx.add(Node(f"{STAGE}/score/{f:06d}", score_composite, STAGE,
+                             inputs={"result": out["composites"][f], "reference": Out(r.id)}, params=ScoreParams(frame=f), frame=f))
+            scores[f] = Out(s.id)
+    jitter: dict[int, Out] = {}
+    layers = cl["layers"]
+    for prev, f in zip(frames[:-1], frames[1:]):
+        j = ctx.add(Node(f"{STAGE}/jitter/{f:06d}", garment_jitter, STAGE,
+                         inputs={"layer": layers[f], "warp": out["warps"][f], "previous": out["warps"][prev], "flow": out["flows"][f],
+                                 "mask": masks[f]},
+                         params=JitterParams(frame=f), frame=f))
+        jitter[f] = Out(j.id)
+    out["scores"], out["jitter"] = scores, jitter
+
+
+def _warps(ctx: Context, o: dict[str, Any]) -> list[WarpField]:
+    return [ctx.read(o["warps"][f], WarpField) for f in o["frames"]]
+
+
+def metrics(ctx: Context) -> dict[str, float] | None:
+    o = ctx.outputs[STAGE]
+    ws = _warps(ctx, o)
+
+    def mean(name: str) -> float:
+        return float(np.mean([getattr(w, name) for w in ws]))
+
+    ob, om, oa = mean("outside_before"), mean("outside_motion"), mean("outside_after")
+    bb, bm, ba = mean("boundary_before"), mean("boundary_motion"), mean("boundary_after")
+    comps = [ctx.read(o["composites"][f], CompositeFrame) for f in o["frames"]]
+    m: dict[str, float] = {
+        "frames": len(o["frames"]),
+        "fit_keyframes": len(o["keyframes"]),
+        "outside_frac_before": round(ob, 5), "outside_frac_motion": round(om, 5), "outside_frac_after": round(oa, 5),
+        "boundary_px_before": round(bb, 3), "boundary_px_motion": round(bm, 3), "boundary_px_after": round(ba, 3),
+        "misalignment_after_over_before": round(oa / ob, 4) if ob > 0 else 0.0,
+        "boundary_after_over_before": round(ba / bb, 4) if bb > 0 else 0.0,
+        "tracks_per_frame": round(float(np.mean([w.tracks for w in ws])), 1),
+        "uncovered_frac_mean": round(float(np.mean([c.uncovered_frac for c in comps])), 5),
+        "warp_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["warps"].values())))), 4),
+        "composite_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["composites"].values())))), 4),
+        "flow_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["flows"].values())) or [0.0])), 4),
+    }
+    if o.get("jitter"):
+        js = [ctx.read(r) for r in o["jitter"].values()]
+        m["jitter_px_before"] = round(float(np.mean([j["before"] for j in js])), 4)
+        m["jitter_px_after"] = round(float(np.mean([j["after"] for j in js])), 4)
+    if o.get("scores"):
+        ss = [ctx.read(r) for r in o["scores"].values()]
+        m["psnr_db"] = round(float(np.mean([s["psnr_db"] for s in ss])), 3)
+        m["psnr_db_min"] = round(float(np.min([s["psnr_db"] for s in ss])), 3)
+        m["ssim"] = round(float(np.mean([s["ssim"] for s in ss])), 5)
+        m["ssim_min"] = round(float(np.min([s["ssim"] for s in ss])), 5)
+        m["garment_iou_vs_reference"] = round(float(np.mean([s["garment_iou"] for s in ss])), 5)
+    return m
+
+
+def flags(ctx: Context) -> list[str]:
+    o = ctx.outputs[STAGE]
+    kind = "chosen automatically" if o["automatic"] else "from edits"
+    notes = [f"composite: fit keyframes {kind}: {', '.join(map(str, o['keyframes']))}"]
+    worse = []
+    for f, ref in o["warps"].items():
+        if ref.node in ctx.result.digests:
+            w = ctx.read(ref, WarpField)
+            if w.outside_after > w.outside_before + 0.02:
+                worse.append(f)
+    if worse:
+        notes.append(f"composite: the warp made the fit worse at {len(worse)} frame(s) ({', '.join(map(str, worse[:8]))}"
+                     f"{' ...' if len(worse) > 8 else ''}); add a fit keyframe or a contour segment there ({HOW})")
+    return notes
+
+
+# --------------------------------------------------------------------------------------
+def _write_pngs(folder: Path, items: list[tuple[str, str, Any]]) -> list[Path]:
+    """Write (name, digest, make) PNGs, skipping those whose digest is unchanged since last time."""
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    index_path = folder / "index.json"
+    try:
+        index = json.loads(index_path.read_text()) if index_path.exists() else {}
+    except ValueError:
+        index = {}
+    written = []
+    for name, digest, make in items:
+        p = folder / name
+        if index.get(name) != digest or not p.exists():
+            img = make()
+            if img.ndim == 3 and img.shape[2] == 4:
+                img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+            elif img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            tmp = p.with_name(p.stem + ".part.png")
+            cv2.imwrite(str(tmp), img)
+            tmp.replace(p)
+            index[name] = digest
+        written.append(p)
+    index_path.write_text(json.dumps(index, indent=0))
+    return written
+
+
+def stage_minutes(ctx: Context) -> dict[str, float]:
+    """CPU minutes per stage: the seconds every node of the graph took when it was computed."""
+    per: dict[str, float] = defaultdict(float)
+    for nid, key in ctx.result.keys.items():
+        node = ctx.graph.nodes.get(nid)
+        m = ctx.store.manifest(key)
+        if node is not None and m is not None:
+            per[node.stage] += m.wall_s
+    return {k: round(v / 60.0, 2) for k, v in per.items()}
+
+
+def report(ctx: Context, out_dir: Path) -> list[Path]:
+    from flows.registry import STAGES
+
+    o = ctx.outputs[STAGE]
+    edits = ctx.seq.edits
+    warp_frames = sorted({e.frame for e in edits.fit_keyframes} | {c.frame for c in edits.contour_pairs})
+    minutes = stage_minutes(ctx)
+    stage_metrics: dict[str, Any] = {}
+    for s in STAGES:
+        if s.metrics is None or s.name not in ctx.outputs:
+            continue
+        try:
+            got = s.metrics(ctx)
+        except (KeyError, LookupError):  # a metric that needs nodes only `reclothe eval` builds
+            continue
+        if got:
+            stage_metrics[s.name] = got
+    rep = {
+        "sequence": ctx.seq.name,
+        "frames": len(o["frames"]),
+        "edited_frames": {"pose": len({e.frame for e in edits.pose_keyframes}), "warp": len(warp_frames),
+                          "mask": len({e.frame for e in edits.mask_keyframes})},
+        "fit_keyframes": {"frames": o["keyframes"], "automatic": o["automatic"]},
+        "processing_cpu_min": {**minutes, "total": round(sum(minutes.values()), 2)},
+        "this_run": {"nodes": len(ctx.graph), "reused": ctx.result.hits, "recomputed": ctx.result.computed,
+                     "wall_min": round(ctx.result.wall_s / 60.0, 2)},
+        "metrics": stage_metrics,
+        "thesis_table_6_1": {"note": "the thesis' numbers for its own footage (Intel Core i7, 3.2 GHz)",
+                             "yoga": {"frames": 299, "edited_pose": 12, "edited_warp": 139, "processing_min": 1380}},
+    }
+    jp = out_dir / "report.json"
+    jp.write_text(json.dumps(rep, indent=2))
+    lines = [
+        f"# {ctx.seq.name}: augmentation report",
+        "",
+        "| Scene | Frames | Edited frames (pose) | Edited frames (warp) | Processing time (CPU min) |",
+        "|---|---|---|---|---|",
+        f"| {ctx.seq.name} | {rep['frames']} | {rep['edited_frames']['pose']} | {rep['edited_frames']['warp']} | "
+        f"{rep['processing_cpu_min']['total']} |",
+        "| Yoga (thesis Table 6.1) | 299 | 12 | 139 | 1380 |",
+        "",
+        f"Fit keyframes ({'chosen automatically' if o['automatic'] else 'from edits'}): {', '.join(map(str, o['keyframes']))}",
+        "",
+        f"This run: {rep['this_run']['nodes']} nodes, {rep['this_run']['reused']} reused, "
+        f"{rep['this_run']['recomputed']} recomputed, {rep['this_run']['wall_min']} min wall-clock.",
+        "",
+        "## CPU minutes per stage",
+        "",
+        "| stage | min |", "|---|---|",
+        *[f"| {k} | {v} |" for k, v in minutes.items()],
+        "",
+        "## Metrics",
+        "",
+    ]
+    for name, ms in stage_metrics.items():
+        lines += [f"### {name}", "", "| metric | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in ms.items()], ""]
+    mp = out_dir / "report.md"
+    mp.write_text("\n".join(lines))
+    return [jp, mp]
+
+
+def export(ctx: Context, out_dir: Path) -> list[Path]:
+    """augmented.mp4, side_by_side.mp4, layers/garment/*.png (full-frame RGBA), layers/mask/*.png,
+    composite/{composite_sheet,alignment_sheet}.png, report.json, report.md."""
+    from tasks.ingest.contact import contact_sheet, ContactSheetParams, sample_frames
+
+    o = ctx.outputs[STAGE]
+    ing = ctx.outputs["ingest"]
+    frames = o["frames"]
+    fps = float(ing.get("fps") or 25.0)
+    digest = {f: ctx.result.digests[o["composites"][f].node]["out"] for f in frames}
+    src = {f: ctx.result.digests[ing["frames"][f].node][ing["frames"][f].output] for f in frames}
+
+    def load(d: str) -> np.ndarray:
+        return decode(ctx.store.read(d), CompositeFrame).rgb
+
+    files = [write_mp4(out_dir / "augmented.mp4", [digest[f] for f in frames], load, fps)]
+
+    def load_pair(d: str) -> np.ndarray:
+        a, b = d.split("|")
+        left = decode(ctx.store.read(a), np.ndarray)
+        return side_by_side(left, load(b), width=min(960, left.shape[1]))
+
+    files.append(write_mp4(out_dir / "side_by_side.mp4", [f"{src[f]}|{digest[f]}" for f in frames], load_pair, fps))
+    masks = ctx.outputs["segment"]["masks"]
+
+    def garment_png(f: int):
+        def make() -> np.ndarray:
+            c = load_full(digest[f])
+            out = np.zeros(c.rgb.shape[:2] + (4,), np.uint8)
+            x0, y0, x1, y1 = c.box
+            out[y0:y1, x0:x1] = c.garment
+            return out
+        return make
+
+    def load_full(d: str) -> CompositeFrame:
+        return decode(ctx.store.read(d), CompositeFrame)
+
+    def mask_png(f: int):
+        return lambda: ctx.read(masks[f], np.ndarray).astype(np.uint8) * 255
+
+    layers = out_dir / "layers"
+    files += _write_pngs(layers / "garment", [(f"{f:06d}.png", digest[f], garment_png(f)) for f in frames])[:1]
+    mdig = {f: ctx.result.digests[masks[f].node][masks[f].output] for f in frames}
+    files += _write_pngs(layers / "mask", [(f"{f:06d}.png", mdig[f], mask_png(f)) for f in frames])[:1]
+    shown = sample_frames(frames, SHEET_FRAMES)
+    sheet = contact_sheet([load(digest[f]) for f in shown], ContactSheetParams(labels=tuple(shown)))
+    d = out_dir / STAGE
+    files.append(write_png(d / "composite_sheet.png", sheet))
+    cl = ctx.outputs["cloth"]
+    pics = []
+    for f in shown:
+        pics.append(alignment_picture(ctx.read(ing["frames"][f], np.ndarray), ctx.read(cl["layers"][f], GarmentLayer),
+                                      ctx.read(o["warps"][f], WarpField), ctx.read(masks[f], np.ndarray), AlignmentParams(frame=f)))
+    files.append(write_png(d / "alignment_sheet.png", contact_sheet(pics, ContactSheetParams(labels=tuple(shown)))))
+    warps = {str(f): {k: getattr(w, k) for k in ("outside_before", "outside_motion", "outside_after", "boundary_before",
+                                                  "boundary_motion", "boundary_after", "tracks", "contour_points", "user_points")}
+             | {"keys": list(w.keys)} for f, w in zip(frames, _warps(ctx, o))}
+    (d / "alignment.json").write_text(json.dumps(warps, indent=1))
+    files.append(d / "alignment.json")
+    files += report(ctx, out_dir)
+    return files
