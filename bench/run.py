@@ -13,7 +13,7 @@ engine.*: a graph of FRAMES x 15 trivial per-frame tasks (a chain of 15 per fram
   2 local worker processes, ideal = sum of the tasks' own times / 2; worker start-up is
   reported apart as engine.cluster_start_s.
 body.*, render.*: see bench_body_render; synth.*: see bench_synth; segment.*: see
-bench_segment and bench_segment_sequence; markers.*: see bench_markers.
+bench_segment and bench_segment_sequence; markers.*: see bench_markers; augment.*: see bench_augment.
 """
 
 from __future__ import annotations
@@ -584,6 +584,57 @@ def bench_cloth(frames: int = 10, start: int = 60) -> dict[str, float]:
     return out
 
 
+def pose_edit(seq, ctx, frame: int, joint: str = "lowerarm01.L", delta: float = 0.1):
+    """`seq` with one per-joint pose edit at `frame`: `joint` pinned `delta` rad off its fit."""
+    import dataclasses
+
+    from schemas.edits import PoseKeyframe
+    from tasks.body.fit import PoseFit
+    from tasks.body.joints import INDEX
+
+    fit = ctx.read(ctx.outputs["body"]["fits"][frame], PoseFit)
+    rot = np.asarray(fit.rotvecs, np.float64)[INDEX[joint]] + (0.0, 0.0, delta)
+    edit = PoseKeyframe(frame=frame, joints={joint: tuple(float(v) for v in rot)})
+    return dataclasses.replace(seq, edits=seq.edits.with_edit("pose_keyframes", edit))
+
+
+def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str, float]:
+    """The whole pipeline on `name` from an empty store on `workers` local workers (worker
+    start-up included, as a user sees it): augment.<name>_total_s (augment.yoga_total_s for
+    yoga, and augment.thesis_speedup against the thesis' 1380 min); then one per-joint pose
+    edit on the middle frame and `augment` again: augment.edit_node_frac (nodes recomputed /
+    nodes of the full run) and augment.edit_time_frac (its wall time / the full run's)."""
+    from flows import sequences
+    from flows.pipeline import augment
+
+    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
+    key = name.replace("-", "_")
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(store_root or Path(tmp) / "store")
+        store.check_writable()
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="processes", workers=workers) as r:
+            ctx, summary = augment(seq, store, r, out_dir=Path(tmp) / "out")
+        total = time.perf_counter() - t0
+        out[f"augment.{key}_total_s"] = round(total, 1)
+        out[f"augment.{key}_nodes"] = summary["nodes"]
+        out[f"augment.{key}_computed"] = summary["computed"]
+        if name == "yoga":
+            out["augment.yoga_total_s"] = round(total, 1)
+            out["augment.thesis_speedup"] = round(1380 * 60 / total, 1)
+        frames = ctx.outputs["ingest"]["indices"]
+        edited = pose_edit(seq, ctx, frames[len(frames) // 2])
+        t0 = time.perf_counter()
+        with Runner(store, scheduler="processes", workers=workers) as r:
+            _, again = augment(edited, store, r, out_dir=Path(tmp) / "out")
+        out["augment.edit_node_frac"] = round(again["computed"] / summary["nodes"], 4)
+        out["augment.edit_time_frac"] = round((time.perf_counter() - t0) / total, 4)
+        print(f"  {name}: {total:.0f} s for {summary['nodes']} nodes; a pose edit recomputes "
+              f"{again['computed']} nodes ({out['augment.edit_node_frac']:.1%}) in {out['augment.edit_time_frac']:.1%} of the time", flush=True)
+    return out
+
+
 def machine() -> dict[str, object]:
     return {
         "machine.cpus": os.cpu_count() or 0,
@@ -598,12 +649,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light,cloth",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light,cloth,augment",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
                          "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train), fit (initial "
                          "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers), "
                          "light (colour sampling, lights and albedo clustering on one core), cloth (garments simulated and "
-                         "rendered on one core)")
+                         "rendered on one core), augment (the whole pipeline from an empty store, then one pose edit)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
                          "reused; default: a temporary one, rendering first)")
@@ -632,6 +683,8 @@ def main() -> None:
         results.update(bench_light(2 if a.quick else 3, 30 if a.quick else 299))
     if "cloth" in only:
         results.update(bench_cloth(4 if a.quick else 10))
+    if "augment" in only:
+        results.update(bench_augment("yoga-small" if a.quick else "yoga", None, a.workers))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")

@@ -267,8 +267,10 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
     assert rep["processing_cpu_min"]["cloth"] > 0 and "cloth" in rep["metrics"] and "composite" in rep["metrics"]
     with Runner(st, scheduler="sync") as r:
         mc = evaluate(seq, st, r, stage="composite")
-    # on the true body the garment already sits on the actor: the reference is the composite itself
-    assert mc["psnr_db"] > 40 and mc["ssim"] > 0.99 and mc["frames"] == 4 and "jitter_px_after" in mc
+    # on the true body the reference is the unwarped composite: they differ only where the warp
+    # pulled the garment's outline (its ease) onto the actor's
+    assert mc["psnr_db"] > 20 and mc["ssim"] > 0.8 and mc["garment_iou_vs_reference"] > 0.7 and mc["frames"] == 4
+    assert mc["outside_frac_after"] < mc["outside_frac_before"] and "jitter_px_after" in mc
     # a fit keyframe edit recomputes the composite's chains and frames, nothing upstream
     from schemas.edits import Edits, FitKeyframe
 

@@ -122,7 +122,7 @@ def test_tracks_follow_the_video_and_die_where_it_cannot_be_followed():
 
 # --------------------------------------------------------------------------------------
 # the silhouette warp
-def test_automatic_contour_matches_carry_the_body_misfit_over_to_the_garment():
+def test_automatic_contour_matches_move_the_garment_or_the_body_outline_onto_the_actor():
     from tasks.warp.field import apply_warp, misalignment
     from tasks.warp.silhouette import SilhouetteParams, auto_matches, rbf_field
 
@@ -130,7 +130,7 @@ def test_automatic_contour_matches_carry_the_body_misfit_over_to_the_garment():
     body = _disc(h, w, (60, 50), 20)  # the fitted body is 5 px too thin ...
     garment = _disc(h, w, (60, 50), 22)  # ... the garment stands 2 px off it ...
     actor = _disc(h, w, (60, 50), 25)  # ... and the actor is wider
-    params = SilhouetteParams()
+    params = SilhouetteParams(source="body")
     p, q = auto_matches(garment, garment | body, body, actor, params)
     assert len(p) > 20 and np.allclose(np.linalg.norm(q - p, axis=1), 5.0, atol=1.5)  # radially outwards by the misfit
     field = rbf_field(p, q, (h, w), params)
@@ -144,6 +144,9 @@ def test_automatic_contour_matches_carry_the_body_misfit_over_to_the_garment():
     assert np.allclose(np.linalg.norm(qg - pg, axis=1), 3.0, atol=1.5)
     warped_g = apply_warp(garment.astype(np.float32), rbf_field(pg, qg, (h, w), params)) > 0.5
     assert misalignment(warped_g, warped_g, actor)[1] < 0.4 * misalignment(garment, garment, actor)[1]
+    # ... or kept 2 px outside it
+    pk, qk = auto_matches(garment, garment | body, body, actor, params.model_copy(update={"source": "garment", "stand_off": 2.0}))
+    assert np.allclose(np.linalg.norm(qk - pk, axis=1), 5.0, atol=1.5)
     # a body on the actor's outline: nothing moves
     p0, q0 = auto_matches(garment, garment, actor, actor, params)
     assert np.abs(rbf_field(p0, q0, (h, w), params)).max() < 0.05

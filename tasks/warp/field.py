@@ -81,6 +81,8 @@ class WarpParams(TaskParams):
     motion: bool = Field(default=True, description="apply the motion correction")
     silhouette: bool = Field(default=True, description="apply the silhouette warp")
     contour: SilhouetteParams = Field(default_factory=SilhouetteParams)
+    stand_off: float = Field(default=0.0, ge=0, description="automatic garment matches keep the garment's outline this far [m] "
+                             "outside the actor's (its ease over the skin); converted to pixels at the garment's depth")
     segments: tuple[Segment, ...] = Field(default=(), description="user contour segments at this frame (interpolated)")
 
 
@@ -237,7 +239,12 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
         local = [s.model_copy(update={"garment": tuple(tuple(np.subtract(p, offset)) for p in s.garment),
                                       "actor": tuple(tuple(np.subtract(p, offset)) for p in s.actor)}) for s in params.segments]
         up, uq = segment_matches(local, g_m, actor, t, params.contour)
-        ap, aq = auto_matches(g_m, occ_m, body_m, actor, params.contour)
+        contour = params.contour
+        if params.stand_off > 0 and contour.source == "garment":
+            z = _crop(layer, "depth", box, np.inf)
+            z = float(np.median(z[np.isfinite(z)])) if np.isfinite(z).any() else 1.0
+            contour = contour.model_copy(update={"stand_off": params.stand_off * float(camera.K[t][0, 0]) / max(z, 1e-3)})
+        ap, aq = auto_matches(g_m, occ_m, body_m, actor, contour)
         if len(up) and len(aq):  # the user's segments replace the automatic matches near them
             from scipy.spatial import cKDTree
 

@@ -8,13 +8,17 @@ Correspondences come from two sources:
   actor silhouette at keyframes, interpolated linearly between keyframes (the i-th pair of a
   keyframe continues the i-th of the keyframe before), snapped to the nearest contour pixel of the frame, traced along the contour (the
   shorter way round) and matched by arc length;
-* automatically, where the user gave none: points of the body model's outline near the
-  garment, each matched to the nearest actor contour point whose outward normal agrees (and
-  that lies along that normal), the displacements median-filtered along the contour. The
-  misfit of the body is what puts the garment off the actor; moving the garment with the
-  body's correction keeps what the simulation made of it (the ease of a shirt over the skin,
-  the flare of a skirt). `source="garment"` instead pulls the garment's own outline, where it
-  hugs the body, onto the actor's.
+* automatically, where the user gave none (`source="garment"`, the thesis' choice): points
+  of the garment's outline that lie on the rendered actor's outline (no body or garment beyond
+  them) and hug the body model (its outline within `tight` px: a skirt's flare is not pulled
+  onto the legs), each matched to the nearest actor contour point whose outward normal agrees
+  and that lies along that normal, the displacements median-filtered along the contour. The
+  garment then sits on the actor's outline (`stand_off` px outside it keeps some ease).
+  `source="body"` moves the body model's outline near the garment onto the actor's instead
+  and carries that correction over to the garment: the body's misfit is removed and the
+  garment keeps all its ease. Measured on yoga (T-shirt, fitted body, 30 frames): garment
+  pixels outside the actor 16.4 % -> 6.5 % with "garment", 14.2 % with a 1.6 cm stand-off,
+  15.1 % with "body" (most of what stays is the shirt's ease over the skin).
 
 Fields use the backward convention of DESIGN.md §4: the value at an output pixel is the
 offset to where the layer is sampled. A correspondence garment p -> actor q is therefore a
@@ -46,10 +50,12 @@ class Segment(TaskParams):
 
 
 class SilhouetteParams(TaskParams):
-    source: str = Field(default="body", pattern="^(body|garment)$",
+    source: str = Field(default="garment", pattern="^(body|garment)$",
                         description="automatic matches move the body's outline (body) or the garment's (garment) onto the actor's")
     near: float = Field(default=15.0, gt=0, description="source body: outline points this close [px] to the garment")
     tight: float = Field(default=12.0, gt=0, description="source garment: only where the body's outline is this close [px] to the garment's")
+    stand_off: float = Field(default=0.0, ge=0, description="source garment: the garment's outline is matched this far [px] outside "
+                             "the actor's (the cloth's ease over the skin; warp_field sets it from WarpParams.stand_off in metres)")
     max_dist: float = Field(default=40.0, gt=0, description="an automatic match moves a contour point at most this far [px]")
     min_normal_dot: float = Field(default=0.5, ge=-1, le=1, description="outward normals of matched points agree at least this much")
     median: int = Field(default=11, ge=1, description="median window along the contour [points]")
@@ -175,7 +181,7 @@ def auto_matches(garment: np.ndarray, occupied: np.ndarray, body: np.ndarray, ac
         ok = np.isfinite(d)
         jj = np.where(ok, j, 0)
         dot = (anrm[jj] * c.normals).sum(1)
-        disp = apts[jj] - c.points
+        disp = apts[jj] + (anrm[jj] * params.stand_off if params.source == "garment" else 0.0) - c.points
         along = np.abs((disp * c.normals).sum(1)) >= 0.5 * np.linalg.norm(disp, axis=1) - 1.0
         sel &= ok & (dot >= params.min_normal_dot) & along
         if not sel.any():
