@@ -268,3 +268,27 @@ def test_keyframes_come_from_edits_or_where_the_body_fits_best():
     assert choose_keyframes([], KeyframeParams(frames=frames, user=(50, 3))).frames == (3, 50)
     with pytest.raises(InputError, match=r"fit keyframe\(s\) \[70\]: not frames"):
         choose_keyframes([], KeyframeParams(frames=frames, user=(70,)))
+
+
+def test_the_silhouette_warp_is_averaged_over_neighbouring_frames():
+    from tasks.warp.field import SmoothParams, WarpField, smooth_warp
+
+    h, w = 60, 80
+    lay = _layer(_disc(h, w, (40, 30), 15).astype(np.float32), frame=5)
+
+    def wf(frame: int, dx: float, box=(0, 0, w, h)) -> WarpField:
+        bw, bh = box[2] - box[0], box[3] - box[1]
+        sil = np.zeros((bh, bw, 2), np.float16)
+        sil[..., 0] = dx
+        return WarpField(box=box, field=sil.astype(np.float32), motion=np.zeros((bh, bw, 2), np.float16), silhouette=sil,
+                         frame=frame, keys=(), tracks=0, contour_points=0, user_points=0, outside_before=0.0, outside_motion=0.0,
+                         outside_after=0.0, boundary_before=0.0, boundary_motion=0.0, boundary_after=0.0)
+
+    mask = _disc(h, w, (40, 30), 15)
+    out = smooth_warp([wf(4, 1.0), wf(5, 3.0), wf(6, 5.0, box=(10, 0, w, h))], lay, mask, SmoothParams(frame=5, sigma=1.0))
+    k = np.exp(-0.5)
+    assert np.allclose(out.field[:, 20:, 0], (k * 1 + 3 + k * 5) / (1 + 2 * k), atol=0.01)  # where all three reach
+    assert np.allclose(out.field[:, :10, 0], (k * 1 + 3) / (1 + 2 * k), atol=0.01)  # the third's box does not
+    assert out.outside_before == 0.0 and out.outside_after > 0  # re-measured on the smoothed field
+    with pytest.raises(InputError, match="got the warps of frames"):
+        smooth_warp([wf(4, 1.0)], lay, mask, SmoothParams(frame=5))

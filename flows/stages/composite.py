@@ -5,7 +5,8 @@ Per frame: DIS flow with the previous frame (parallel) -> fit keyframes (the use
 window where the body's silhouette fits best) -> tracks seeded at each keyframe and moved
 along the flow, forward to the next keyframe and backward to the previous (short chains,
 parallel) -> one warp per frame (motion correction from the two keyframes' tracks, silhouette
-warp, composed) -> the composite. An edit touches: a fit keyframe, the chains on both sides
+warp) -> the silhouette warp averaged over the neighbouring frames and composed with the
+motion correction -> the composite. An edit touches: a fit keyframe, the chains on both sides
 of it; a contour segment, the warps of its frames; a pose edit, everything from the frames
 it changes on (the simulation runs on from there).
 
@@ -31,7 +32,7 @@ from schemas.errors import InputError
 from tasks.cloth.render import GarmentLayer
 from tasks.composite.composite import CompositeFrame, CompositeParams, composite, side_by_side
 from tasks.composite.score import AlignmentParams, JitterParams, ScoreParams, alignment_picture, garment_jitter, score_composite
-from tasks.warp.field import WarpField, WarpParams, warp_field
+from tasks.warp.field import SmoothParams, WarpField, WarpParams, smooth_warp, warp_field
 from tasks.warp.flow import FlowParams, pair_flow
 from tasks.warp.keys import AgreementParams, KeyframeChoice, KeyframeParams, choose_keyframes, silhouette_agreement
 from tasks.warp.silhouette import interpolate_segments
@@ -39,6 +40,7 @@ from tasks.warp.track import SeedParams, TrackParams, advance_tracks, seed_track
 
 STAGE = "composite"
 SHEET_FRAMES = 12
+SMOOTH = 3  # the silhouette warp is averaged over this many frames on either side
 HOW = ("fit keyframes: `reclothe edit fit SEQ --frame N` (where the garment sits right); contour segments: "
        "`reclothe edit contour SEQ --frame N --garment x0,y0,x1,y1 --actor x0,y0,x1,y1`")
 
@@ -119,6 +121,7 @@ def build(ctx: Context) -> bool:
                              params=TrackParams(frame=f, direction="backward"), frame=f))
             prev = Out(n.id)
             bw[f] = prev
+    raw: dict[int, Out] = {}
     warps: dict[int, Out] = {}
     comps: dict[int, Out] = {}
     pairs = list(ctx.seq.edits.contour_pairs)
@@ -131,13 +134,18 @@ def build(ctx: Context) -> bool:
             inputs["after"] = bw[f]
         w = ctx.add(Node(f"{STAGE}/warp/{f:06d}", warp_field, STAGE, inputs=inputs,
                          params=WarpParams(frame=f, segments=tuple(interpolate_segments(pairs, f))), frame=f))
-        warps[f] = Out(w.id)
+        raw[f] = Out(w.id)
+    for f in frames:
+        near = [raw[g] for g in frames[max(0, pos[f] - SMOOTH):pos[f] + SMOOTH + 1]]
+        s = ctx.add(Node(f"{STAGE}/warp/smooth/{f:06d}", smooth_warp, STAGE,
+                         inputs={"warps": near, "layer": cl["layers"][f], "mask": masks[f]}, params=SmoothParams(frame=f), frame=f))
+        warps[f] = Out(s.id)
         c = ctx.add(Node(f"{STAGE}/frame/{f:06d}", composite, STAGE,
                          inputs={"frame": ing["frames"][f], "layer": cl["layers"][f], "mask": masks[f], "warp": warps[f]},
                          params=CompositeParams(frame=f), frame=f))
         comps[f] = Out(c.id)
     out: dict[str, Any] = {"frames": frames, "keyframes": keys, "automatic": not user, "keyframe_node": Out(kn.id),
-                           "flows": flows, "warps": warps, "composites": comps}
+                           "flows": flows, "raw": raw, "warps": warps, "composites": comps}
     if ctx.evaluates(STAGE):
         add_eval(ctx, cl, out)
     ctx.outputs[STAGE] = out
@@ -197,7 +205,8 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "boundary_after_over_before": round(ba / bb, 4) if bb > 0 else 0.0,
         "tracks_per_frame": round(float(np.mean([w.tracks for w in ws])), 1),
         "uncovered_frac_mean": round(float(np.mean([c.uncovered_frac for c in comps])), 5),
-        "warp_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["warps"].values())))), 4),
+        "warp_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["raw"].values())))
+                                        + np.mean(ctx.wall_s(list(o["warps"].values())))), 4),
         "composite_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["composites"].values())))), 4),
         "flow_s_per_frame": round(float(np.mean(ctx.wall_s(list(o["flows"].values())) or [0.0])), 4),
     }

@@ -21,6 +21,7 @@ outline on the rendered actor's outline to the actor's contour.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,7 @@ from tasks.warp.dtfilter import fill_holes
 from tasks.warp.silhouette import Segment, SilhouetteParams, auto_matches, rbf_field, segment_matches
 from tasks.warp.track import Tracks, body_trajectory
 
-__all__ = ["WarpField", "WarpParams", "apply_warp", "covered", "misalignment", "warp_field", "warp_box"]
+__all__ = ["SmoothParams", "WarpField", "WarpParams", "apply_warp", "compose", "covered", "smooth_warp", "misalignment", "warp_field", "warp_box"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class WarpField:
 
     field (h, w, 2) float32 [px]: the output pixel (x0 + j, y0 + i) shows the layer at its
     centre plus field[i, j]; motion (h, w, 2) float16: the motion-correction part alone;
+    silhouette (h, w, 2) float16: the silhouette warp alone (field = the two composed);
     keys: the fit keyframes whose tracks were used; tracks: live, visible tracks used;
     contour_points: silhouette correspondences (user: from user segments); outside_*:
     fraction of garment pixels outside the actor's silhouette before / after the motion
@@ -54,6 +56,7 @@ class WarpField:
     box: tuple[int, int, int, int]
     field: np.ndarray
     motion: np.ndarray
+    silhouette: np.ndarray
     frame: int
     keys: tuple[int, ...]
     tracks: int
@@ -70,7 +73,8 @@ class WarpField:
 class WarpParams(TaskParams):
     frame: int = Field(ge=0)
     margin: int = Field(default=48, ge=0, description="the warp box is the layer's box grown by this [px]")
-    cell: int = Field(default=2, ge=1, description="grid cell of the motion-correction map [px]")
+    cell: int = Field(default=4, ge=1, description="grid cell of the motion-correction map [px] (the seeds' spacing: about one "
+                      "sample a cell, so the median sees a neighbourhood)")
     median: int = Field(default=5, ge=1, description="median window over correction samples [cells] (odd)")
     sigma_s: float = Field(default=40.0, gt=0, description="domain-transform spatial sigma [px] for hole filling")
     sigma_r: float = Field(default=0.3, gt=0, description="domain-transform range sigma (colours in [0, 1])")
@@ -196,8 +200,6 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
     source frame (the guide of the hole filling); mask (H, W) bool: the actor's silhouette;
     body_mask (H, W) bool: the body model's silhouette; before / after: the tracks of the fit
     keyframes before and after this frame, moved to it (None at the sequence's ends)."""
-    import cv2
-
     t = params.frame
     H, W = layer.height, layer.width
     for name, a in (("frame", frame[..., 0] if frame.ndim == 3 else frame), ("mask", mask), ("body_mask", body_mask)):
@@ -227,7 +229,6 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
         mot, used = _motion_field(layer, state, garment, camera, guide, pairs, box, params)
     else:
         mot, used = np.zeros((y1 - y0, x1 - x0, 2), np.float32), 0
-    g0 = covered(alpha)
     g_m = covered(apply_warp(alpha, mot))
     occ_m = apply_warp(occ, mot)
     body_m = apply_warp(body, mot)
@@ -255,17 +256,73 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
         q = np.concatenate([uq, aq]) if len(uq) else aq
         n_user, n_pts = len(up), len(p)
         sil = rbf_field(p, q, (y1 - y0, x1 - x0), params.contour)
-    # W(y) = W_s(y) + W_m(y + W_s(y))
-    h, w = mot.shape[:2]
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    mot_at = cv2.remap(mot, xs + sil[..., 0], ys + sil[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    total = (sil + mot_at).astype(np.float32)
-    g_a = covered(apply_warp(alpha, total))
-    occ_a = apply_warp(occ, total)
-    ob, bb = misalignment(g0, occ, actor)
-    om, bm = misalignment(g_m, occ_m, actor)
-    oa, ba = misalignment(g_a, occ_a, actor)
-    return WarpField(box=box, field=total, motion=mot.astype(np.float16), frame=t, keys=keys, tracks=used,
-                     contour_points=n_pts, user_points=n_user,
+    total = compose(sil, mot)
+    ob, bb, om, bm, oa, ba = _measure(alpha, occ, actor, mot, total)
+    return WarpField(box=box, field=total, motion=mot.astype(np.float16), silhouette=sil.astype(np.float16), frame=t, keys=keys,
+                     tracks=used, contour_points=n_pts, user_points=n_user,
                      outside_before=round(ob, 6), outside_motion=round(om, 6), outside_after=round(oa, 6),
                      boundary_before=round(bb, 4), boundary_motion=round(bm, 4), boundary_after=round(ba, 4))
+
+
+def compose(sil: np.ndarray, mot: np.ndarray) -> np.ndarray:
+    """W(y) = W_s(y) + W_m(y + W_s(y)): the silhouette warp applied to the motion-corrected layer."""
+    import cv2
+
+    h, w = mot.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    mot_at = cv2.remap(np.ascontiguousarray(mot, np.float32), xs + sil[..., 0], ys + sil[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return (sil + mot_at).astype(np.float32)
+
+
+def _measure(alpha: np.ndarray, occ: np.ndarray, actor: np.ndarray, mot: np.ndarray, total: np.ndarray) -> tuple[float, ...]:
+    """Misalignment (outside fraction, boundary px) before, after the motion correction, after both."""
+    ob, bb = misalignment(covered(alpha), occ, actor)
+    om, bm = misalignment(covered(apply_warp(alpha, mot)), apply_warp(occ, mot), actor)
+    oa, ba = misalignment(covered(apply_warp(alpha, total)), apply_warp(occ, total), actor)
+    return ob, bb, om, bm, oa, ba
+
+
+class SmoothParams(TaskParams):
+    frame: int = Field(ge=0)
+    sigma: float = Field(default=1.5, gt=0, description="temporal Gaussian of the silhouette warp [frames]")
+
+
+def _paste(a: np.ndarray, box: tuple[int, int, int, int], into: tuple[int, int, int, int]) -> np.ndarray:
+    """A box array moved into another box (zero where it does not reach)."""
+    x0, y0, x1, y1 = into
+    out = np.zeros((y1 - y0, x1 - x0) + a.shape[2:], np.float32)
+    bx0, by0, bx1, by1 = box
+    ix0, iy0, ix1, iy1 = max(x0, bx0), max(y0, by0), min(x1, bx1), min(y1, by1)
+    if ix1 > ix0 and iy1 > iy0:
+        out[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0] = a[iy0 - by0:iy1 - by0, ix0 - bx0:ix1 - bx0]
+    return out
+
+
+@task(version=1, libraries=("opencv-python-headless",))
+def smooth_warp(warps: list[WarpField], layer: GarmentLayer, mask: np.ndarray, params: SmoothParams) -> WarpField:
+    """Frame `params.frame`'s warp with its silhouette part averaged over the neighbouring
+    frames' (`warps`: this frame's and its neighbours', Gaussian weights in time): matching
+    contours frame by frame makes the garment's edge flicker, the actor's does not. The
+    motion correction (temporally coherent by construction) is kept as it is."""
+    t = params.frame
+    me = next((w for w in warps if w.frame == t), None)
+    if me is None or layer.frame != t:
+        raise InputError(f"smooth_warp: frame {t} got the warps of frames {[w.frame for w in warps]} and the layer of {layer.frame}")
+    box = me.box
+    acc = np.zeros(me.field.shape, np.float32)
+    wsum = 0.0
+    for w in warps:
+        k = float(np.exp(-0.5 * ((w.frame - t) / params.sigma) ** 2))
+        acc += k * _paste(w.silhouette.astype(np.float32), w.box, box)
+        wsum += k
+    sil = acc / wsum
+    mot = me.motion.astype(np.float32)
+    total = compose(sil, mot)
+    alpha = _crop(layer, "linear", box)[..., 3].astype(np.float32)
+    occ = covered(alpha) | np.isfinite(_crop(layer, "body_depth", box, np.inf))
+    x0, y0, x1, y1 = box
+    ob, bb, om, bm, oa, ba = _measure(alpha, occ, np.ascontiguousarray(mask[y0:y1, x0:x1]), mot, total)
+    return dataclasses.replace(me, field=total, silhouette=sil.astype(np.float16),
+                               outside_before=round(ob, 6), outside_motion=round(om, 6), outside_after=round(oa, 6),
+                               boundary_before=round(bb, 4), boundary_motion=round(bm, 4), boundary_after=round(ba, 4))

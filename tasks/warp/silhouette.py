@@ -58,11 +58,12 @@ class SilhouetteParams(TaskParams):
                              "the actor's (the cloth's ease over the skin; warp_field sets it from WarpParams.stand_off in metres)")
     max_dist: float = Field(default=40.0, gt=0, description="an automatic match moves a contour point at most this far [px]")
     min_normal_dot: float = Field(default=0.5, ge=-1, le=1, description="outward normals of matched points agree at least this much")
-    median: int = Field(default=11, ge=1, description="median window along the contour [points]")
+    median: int = Field(default=31, ge=1, description="median window along the contour [points]")
     step: int = Field(default=4, ge=1, description="one RBF centre per this many contour points")
     snap: float = Field(default=30.0, gt=0, description="a user point farther than this [px] from every contour is an error")
     sigma: float = Field(default=20.0, gt=0, description="the warp fades out this far [px] from the matched contour")
-    smoothing: float = Field(default=1.0, ge=0, description="RBF smoothing (scipy's RBFInterpolator)")
+    smoothing: float = Field(default=200.0, ge=0, description="RBF smoothing (scipy's RBFInterpolator): a smooth field, "
+                             "not one through every match (their noise is the garment edge's flicker)")
     grid: int = Field(default=4, ge=1, description="the RBF is evaluated every this many pixels and interpolated")
 
 
