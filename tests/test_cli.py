@@ -144,3 +144,26 @@ def test_bad_video_and_unwritable_store(project):
     assert code == 2 and "not writable" in out
     code, out = run("augment", "clip", "--stage", "nope")
     assert code == 2 and "not a stage" in out
+
+
+def test_warp_edits_are_written_replaced_and_removed(project):
+    from flows import sequences as seqs
+
+    assert run("edit", "fit", "clip", "--frame", "12")[0] == 0
+    assert run("edit", "contour", "clip", "--frame", "12", "--garment", "10,20,10,60", "--actor", "8,20,8,61")[0] == 0
+    assert run("edit", "contour", "clip", "--frame", "12", "--garment", "30,20,30,60", "--actor", "28,20,28,61")[0] == 0
+    code, out = run("edit", "contour", "clip", "--frame", "12", "--garment", "11,20,11,60", "--actor", "9,20,9,61", "--index", "0")
+    assert code == 0 and "contour pair 0 at frame 12" in out
+    e = seqs.load("clip", project / "sequences").edits
+    assert [k.frame for k in e.fit_keyframes] == [12]
+    assert [p.garment[0][0] for p in e.contour_pairs] == [11.0, 30.0]
+    code, out = run("edit", "contour", "clip", "--frame", "12", "--garment", "1,2,3", "--actor", "1,2,3,4")
+    assert code == 2 and "--garment must be x0,y0,x1,y1" in out
+    code, out = run("edit", "contour", "clip", "--frame", "12", "--garment", "1,2,3,4", "--actor", "1,2,3,4", "--index", "5")
+    assert code == 2 and "has 2 contour pair(s)" in out
+    assert run("edit", "fit", "clip", "--frame", "12", "--remove")[0] == 0
+    code, out = run("edit", "fit", "clip", "--frame", "12", "--remove")
+    assert code == 2 and "no fit keyframe at frame 12" in out
+    assert seqs.load("clip", project / "sequences").edits.fit_keyframes == []
+    code, out = run("augment", "clip", "--garment", "poncho", "--scheduler", "sync")
+    assert code == 2 and "neither a built-in" in out
