@@ -131,6 +131,22 @@ def test_the_garment_follows_the_moving_body_outside_it_and_deterministically(ri
     assert np.array_equal(again.positions, states[3].positions) and np.array_equal(again.velocities, states[3].velocities)
 
 
+@pytest.mark.body
+def test_a_body_that_jumps_gets_the_garment_put_back_on_it(rig, coarse_shirt):
+    """A fitted body that jumps 1.5 m in one frame tears any garment; it is put back on the
+    body there and the frame flagged (or, with recover=False, the simulation stops)."""
+    from tasks.cloth.sim import DrapeParams, EngineConfig, SimParams, SimulationExploded, drape, load_cloth_engine, simulate_frame
+
+    engine = load_cloth_engine(EngineConfig())
+    a, b = _pose(rig, 0.0), _pose(rig, 0.2, 0.0, (1.5, 0.0, 0.0))
+    s0 = drape(coarse_shirt, rig, a, engine, DrapeParams(settle_frames=2))
+    with pytest.raises(SimulationExploded, match="frame 1"):
+        simulate_frame(s0, coarse_shirt, rig, a, b, engine, SimParams(frame=1, recover=False))
+    s1 = simulate_frame(s0, coarse_shirt, rig, a, b, engine, SimParams(frame=1))
+    assert "re-draped after an explosion" in s1.flagged and s1.inside_frac <= 0.02 and s1.stretch_p99 < 0.3
+    assert abs(s1.positions.mean(0)[0] - s0.positions.mean(0)[0] - 1.5) < 0.05  # on the body where it jumped to
+
+
 def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():
     from tasks.cloth.garment import Garment
     from tasks.cloth.sim import SimParams, SimulationExploded, assess

@@ -382,9 +382,10 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
         return lambda: ctx.read(masks[f], np.ndarray).astype(np.uint8) * 255
 
     layers = out_dir / "layers"
-    files += _write_pngs(layers / "garment", [(f"{f:06d}.png", digest[f], garment_png(f)) for f in frames])[:1]
+    _write_pngs(layers / "garment", [(f"{f:06d}.png", digest[f], garment_png(f)) for f in frames])
     mdig = {f: ctx.result.digests[masks[f].node][masks[f].output] for f in frames}
-    files += _write_pngs(layers / "mask", [(f"{f:06d}.png", mdig[f], mask_png(f)) for f in frames])[:1]
+    _write_pngs(layers / "mask", [(f"{f:06d}.png", mdig[f], mask_png(f)) for f in frames])
+    files += [layers / "garment", layers / "mask"]
     shown = sample_frames(frames, SHEET_FRAMES)
     sheet = contact_sheet([load(digest[f]) for f in shown], ContactSheetParams(labels=tuple(shown)))
     d = out_dir / STAGE

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import math
 import logging
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,6 +73,11 @@ class SimParams(TaskParams):
     spike_ratio: float = Field(default=25.0, gt=1, description="a frame whose kinetic energy jumps by this factor over the previous frame's is flagged")
     spike_floor: float = Field(default=0.02, ge=0, description="... when it also exceeds this many joules")
     explode_speed: float = Field(default=20.0, gt=0, description="a garment vertex faster than this [m/s] means an explosion: it stops")
+    recover: bool = Field(default=True, description=(
+        "after an explosion in a frame (a fitted body that jumps or folds into itself), put the garment back on the body "
+        "(carried from the rest pose by the nearest body vertices, settled for `recover_frames`) and go on, flagging the "
+        "frame; False: stop there"))
+    recover_frames: int = Field(default=3, ge=1, description="frames of damped settling after a recovery")
 
 
 @dataclass(frozen=True)
@@ -466,7 +472,22 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
         raise InputError(f"simulate_frame: the state has {state.positions.shape} positions, the garment {garment.vertices.shape}")
     sim = engine.sim(garment, rig, params)
     x, v, speed = sim.advance(state.positions, state.velocities, b0, b1, 1.0 / params.fps, substeps_for(params), params.air_damping)
-    return assess(garment, x, v, b1, rig.faces, params.frame, state.kinetic, speed, params)
+    try:
+        return assess(garment, x, v, b1, rig.faces, params.frame, state.kinetic, speed, params)
+    except SimulationExploded as exc:
+        if not params.recover:
+            raise
+        # back onto the body: each garment vertex keeps its rest offset from the nearest body vertex
+        from scipy.spatial import cKDTree
+
+        _, nn = cKDTree(np.asarray(rig.vertices, np.float64)).query(np.asarray(garment.vertices, np.float64))
+        x = (b1[nn] + (garment.vertices - np.asarray(rig.vertices, np.float32)[nn])).astype(np.float32)
+        v = np.zeros_like(x)
+        for _ in range(params.recover_frames):
+            x, v, speed = sim.advance(x, v, b1, b1, 1.0 / params.fps, substeps_for(params), damping=2.0)
+        out = assess(garment, x, v, b1, rig.faces, params.frame, None, speed, params)
+        note = f"re-draped after an explosion ({str(exc).split(': ', 1)[-1].split(';')[0]})"
+        return dataclasses.replace(out, flagged="; ".join(f for f in (note, out.flagged) if f))
 
 
 __all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
