@@ -485,7 +485,9 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
         v = np.zeros_like(x)
         for _ in range(params.recover_frames):
             x, v, speed = sim.advance(x, v, b1, b1, 1.0 / params.fps, substeps_for(params), damping=2.0)
-        out = assess(garment, x, v, b1, rig.faces, params.frame, None, speed, params)
+        # the body itself may be folded into itself there: keep what the settling gives, flagged, rather than stop
+        loose = params.model_copy(update={"explode_stretch": 1e9, "explode_speed": 1e9})
+        out = assess(garment, x, v, b1, rig.faces, params.frame, None, speed, loose)
         note = f"re-draped after an explosion ({str(exc).split(': ', 1)[-1].split(';')[0]})"
         return dataclasses.replace(out, flagged="; ".join(f for f in (note, out.flagged) if f))
 
