@@ -603,7 +603,8 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
     start-up included, as a user sees it): augment.<name>_total_s (augment.yoga_total_s for
     yoga, and augment.thesis_speedup against the thesis' 1380 min); then one per-joint pose
     edit on the middle frame and `augment` again: augment.edit_node_frac (nodes recomputed /
-    nodes of the full run) and augment.edit_time_frac (its wall time / the full run's)."""
+    nodes of the full run) and augment.edit_time_frac (its wall time / the full run's), also
+    as augment.<name>_edit_*."""
     from flows import sequences
     from flows.pipeline import augment
 
@@ -628,10 +629,13 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
         t0 = time.perf_counter()
         with Runner(store, scheduler="processes", workers=workers) as r:
             _, again = augment(edited, store, r, out_dir=Path(tmp) / "out")
-        out["augment.edit_node_frac"] = round(again["computed"] / summary["nodes"], 4)
-        out["augment.edit_time_frac"] = round((time.perf_counter() - t0) / total, 4)
-        print(f"  {name}: {total:.0f} s for {summary['nodes']} nodes; a pose edit recomputes "
-              f"{again['computed']} nodes ({out['augment.edit_node_frac']:.1%}) in {out['augment.edit_time_frac']:.1%} of the time", flush=True)
+        out[f"augment.{key}_edit_node_frac"] = round(again["computed"] / summary["nodes"], 4)
+        out[f"augment.{key}_edit_time_frac"] = round((time.perf_counter() - t0) / total, 4)
+        if name == "yoga":
+            out["augment.edit_node_frac"] = out["augment.yoga_edit_node_frac"]
+            out["augment.edit_time_frac"] = out["augment.yoga_edit_time_frac"]
+        print(f"  {name}: {total:.0f} s for {summary['nodes']} nodes; a pose edit recomputes {again['computed']} nodes "
+              f"({out[f'augment.{key}_edit_node_frac']:.1%}) in {out[f'augment.{key}_edit_time_frac']:.1%} of the time", flush=True)
     return out
 
 
