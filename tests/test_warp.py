@@ -290,5 +290,13 @@ def test_the_silhouette_warp_is_averaged_over_neighbouring_frames():
     assert np.allclose(out.field[:, 20:, 0], (k * 1 + 3 + k * 5) / (1 + 2 * k), atol=0.01)  # where all three reach
     assert np.allclose(out.field[:, :10, 0], (k * 1 + 3) / (1 + 2 * k), atol=0.01)  # the third's box does not
     assert out.outside_before == 0.0 and out.outside_after > 0  # re-measured on the smoothed field
+    # a motion correction that put more of the garment outside the actor in two of the three frames fades
+    import dataclasses
+
+    push = [dataclasses.replace(wf(f, 0.0), motion=np.full((h, w, 2), 2.0, np.float16), outside_motion=0.2 if f != 5 else 0.0)
+            for f in (4, 5, 6)]
+    gated = smooth_warp(push, lay, mask, SmoothParams(frame=5, sigma=1.0))
+    assert np.allclose(gated.field, 2.0 * 1 / (1 + 2 * k), atol=0.01)
+    assert np.allclose(smooth_warp(push, lay, mask, SmoothParams(frame=5, gate=False)).field, 2.0)
     with pytest.raises(InputError, match="got the warps of frames"):
         smooth_warp([wf(4, 1.0)], lay, mask, SmoothParams(frame=5))

@@ -286,6 +286,8 @@ def _measure(alpha: np.ndarray, occ: np.ndarray, actor: np.ndarray, mot: np.ndar
 class SmoothParams(TaskParams):
     frame: int = Field(ge=0)
     sigma: float = Field(default=1.5, gt=0, description="temporal Gaussian of the silhouette warp [frames]")
+    gate: bool = Field(default=True, description="scale the motion correction by the share of neighbouring frames where it helped")
+    tolerance: float = Field(default=0.002, ge=0, description="... helped: the garment's fraction outside the actor grew by at most this")
 
 
 def _paste(a: np.ndarray, box: tuple[int, int, int, int], into: tuple[int, int, int, int]) -> np.ndarray:
@@ -304,7 +306,8 @@ def smooth_warp(warps: list[WarpField], layer: GarmentLayer, mask: np.ndarray, p
     """Frame `params.frame`'s warp with its silhouette part averaged over the neighbouring
     frames' (`warps`: this frame's and its neighbours', Gaussian weights in time): matching
     contours frame by frame makes the garment's edge flicker, the actor's does not. The
-    motion correction (temporally coherent by construction) is kept as it is."""
+    motion correction (temporally coherent by construction) is kept, scaled by the share of
+    the neighbouring frames where it did not work against the actor's silhouette."""
     t = params.frame
     me = next((w for w in warps if w.frame == t), None)
     if me is None or layer.frame != t:
@@ -317,7 +320,15 @@ def smooth_warp(warps: list[WarpField], layer: GarmentLayer, mask: np.ndarray, p
         acc += k * _paste(w.silhouette.astype(np.float32), w.box, box)
         wsum += k
     sil = acc / wsum
-    mot = me.motion.astype(np.float32)
+    gate = 1.0
+    if params.gate:
+        # the share of the neighbouring frames (Gaussian weights) where the motion correction
+        # did not put more of the garment outside the actor: a correction that works against
+        # the silhouette (flow dragged off by fast limbs or loose clothes) fades out smoothly
+        ks = [float(np.exp(-0.5 * ((w.frame - t) / params.sigma) ** 2)) for w in warps]
+        ok = [float(w.outside_motion <= w.outside_before + params.tolerance) for w in warps]
+        gate = float(np.dot(ks, ok) / np.sum(ks))
+    mot = me.motion.astype(np.float32) * np.float32(gate)
     total = compose(sil, mot)
     alpha = _crop(layer, "linear", box)[..., 3].astype(np.float32)
     occ = covered(alpha) | np.isfinite(_crop(layer, "body_depth", box, np.inf))
