@@ -170,6 +170,13 @@ def bench_segment(rgb: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     return out
 
 
+def bench_sequence(name: str):
+    """The spec `sequences/<name>.yaml` of this checkout, and `name` as a results-key part."""
+    from flows import sequences
+
+    return sequences.load(name, Path(__file__).resolve().parents[1] / "sequences"), name.replace("-", "_")
+
+
 def time_stage(seq, store: Store, stage: str, workers: int) -> float:
     """Wall seconds of `stage` of `seq` with every node of that stage computed, on `workers`
     local workers (started beforehand); the stage's refs are dropped afterwards so the next
@@ -198,11 +205,9 @@ def bench_segment_sequence(name: str, store_root: Path | None) -> dict[str, floa
     The stage's refs are dropped between runs so both compute every segment node; the
     sequence's earlier stages come from `store_root` (kept, so a re-run skips rendering) or
     are computed first in a temporary store."""
-    from flows import sequences
     from flows.pipeline import augment
 
-    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
-    key = name.replace("-", "_")
+    seq, key = bench_sequence(name)
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
@@ -225,12 +230,10 @@ def bench_markers_training(name: str, store_root: Path | None) -> dict[str, floa
     markers.<name>_train_s. Every segment and markers node cached in `store_root` is dropped
     first, so all of them are computed; without `store_root` the frames are rendered first in
     a temporary store (markers_train: ~45 min on 2 cores, not counted)."""
-    from flows import sequences
     from flows.pipeline import augment
     from flows.status import plan
 
-    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
-    key = name.replace("-", "_")
+    seq, key = bench_sequence(name)
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
         store.check_writable()
@@ -429,11 +432,9 @@ def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
     """The body stage of a whole sequence (segmented first) on 1 local worker, then on 2:
     body.<name>_1worker_s, _2workers_s, speedup_2workers (the chains from each initial pose
     run in parallel; one initial pose at the first frame is a single chain)."""
-    from flows import sequences
     from flows.pipeline import augment
 
-    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
-    key = name.replace("-", "_")
+    seq, key = bench_sequence(name)
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
@@ -605,11 +606,9 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
     edit on the middle frame and `augment` again: augment.edit_node_frac (nodes recomputed /
     nodes of the full run) and augment.edit_time_frac (its wall time / the full run's), also
     as augment.<name>_edit_*."""
-    from flows import sequences
     from flows.pipeline import augment
 
-    seq = sequences.load(name, Path(__file__).resolve().parents[1] / "sequences")
-    key = name.replace("-", "_")
+    seq, key = bench_sequence(name)
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")

@@ -293,7 +293,7 @@ def report(ctx: Context, out_dir: Path) -> list[Path]:
             continue
         try:
             got = s.metrics(ctx)
-        except (KeyError, LookupError):  # a metric that needs nodes only `reclothe eval` builds
+        except LookupError:  # a metric that needs nodes only `reclothe eval` builds
             continue
         if got:
             stage_metrics[s.name] = got
@@ -368,15 +368,12 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
 
     def garment_png(f: int):
         def make() -> np.ndarray:
-            c = load_full(digest[f])
+            c = decode(ctx.store.read(digest[f]), CompositeFrame)
             out = np.zeros(c.rgb.shape[:2] + (4,), np.uint8)
             x0, y0, x1, y1 = c.box
             out[y0:y1, x0:x1] = c.garment
             return out
         return make
-
-    def load_full(d: str) -> CompositeFrame:
-        return decode(ctx.store.read(d), CompositeFrame)
 
     def mask_png(f: int):
         return lambda: ctx.read(masks[f], np.ndarray).astype(np.uint8) * 255

@@ -14,6 +14,7 @@ from pydantic import BaseModel, Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
+from tasks.metrics.core import mask_iou
 
 __all__ = ["AgreementParams", "KeyframeChoice", "KeyframeParams", "choose_keyframes", "silhouette_agreement"]
 
@@ -27,8 +28,9 @@ def silhouette_agreement(body_mask: np.ndarray, mask: np.ndarray, params: Agreem
     """IoU of the body model's silhouette and the actor's ((H, W) bool each) at one frame."""
     if body_mask.shape != mask.shape:
         raise InputError(f"frame {params.frame}: the body silhouette is {body_mask.shape}, the actor mask {mask.shape}")
-    union = int((body_mask | mask).sum())
-    return float((body_mask & mask).sum()) / union if union else 0.0
+    if not (body_mask.any() or mask.any()):
+        return 0.0  # nothing to agree on: never a keyframe
+    return mask_iou(body_mask, mask)
 
 
 class KeyframeParams(TaskParams):
