@@ -172,6 +172,45 @@ def test_energy_terms(rig):
         Target(mask[:10], cam, 0, 240)
 
 
+def test_reach_prior_breaks_the_forward_backward_mirror(rig):
+    """An arm swung 50 degrees forward and the same arm swung 50 degrees backward look alike
+    to a camera in front; E_reach is zero for the first and adds its weight times the excess
+    to the second."""
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target, reach_excess
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+    from tasks.metrics import mask_iou
+
+    cam = _camera(480, 360)
+    poser = Poser(rig)
+    space = make_space(rig.heads, floor=True)
+    sil, x = {}, {}
+    for name, sign in (("forward", -1.0), ("backward", 1.0)):
+        r = np.zeros((J, 3))
+        r[INDEX["upperarm01.L"]] = (sign * 0.9, 0.0, 0.0)  # about the body's left-right axis
+        posed = poser.pose(np.zeros(3), r)
+        elbow = posed.joints[INDEX["lowerarm01.L"]] - posed.joints[INDEX["upperarm01.L"]]
+        assert np.sign(elbow[1]) == sign  # +Y is the body's back
+        x[name] = space.from_pose(np.zeros(3), r)
+        sil[name] = _truth_mask(rig, cam, 0, np.zeros(3), r)
+        excess = reach_excess(poser.heads, np.zeros(3), r, posed.joints, 0.3)
+        assert (excess == 0) if name == "forward" else (excess > 0.2)
+    assert mask_iou(sil["forward"], sil["backward"]) > 0.85
+    excess = reach_excess(poser.heads, np.zeros(3), space.to_pose(x["backward"])[1], poser.pose(*space.to_pose(x["backward"])).joints, 0.3)
+    for seen in sil.values():
+        target = Target(seen, cam, 0, 360)
+        on = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360), None)
+        off = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360, reach_weight=0), None)
+        assert on(x["forward"]) == off(x["forward"])
+        assert on(x["backward"]) - off(x["backward"]) == pytest.approx(2000.0 * excess, rel=1e-6)
+    # it breaks near ties only: the forward silhouette prefers the forward arm by the prior's
+    # margin more, while the backward silhouette, ~1,000 px different here, still gets its own arm
+    fwd, back = (PoseEnergy(rig, poser, space, Target(sil[k], cam, 0, 360), EnergyParams(fit_height=360), None)
+                 for k in ("forward", "backward"))
+    assert fwd(x["backward"]) - fwd(x["forward"]) > 2000.0 * excess
+    assert back(x["backward"]) < back(x["forward"])
+
+
 def test_shape_estimation_recovers_stature(body):
     """A tall heavy body's silhouette from the average body in the right pose: the MACRO
     stage finds its stature (E_h) and lowers E_shape."""

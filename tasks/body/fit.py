@@ -32,9 +32,9 @@ from schemas.edits import PoseKeyframe
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
-from tasks.body.joints import JOINT_LIMITS, MAJOR_JOINTS, J, joint_index, within_limits
+from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, J, joint_index, within_limits
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
-from tasks.body.rig import Poser, Rig, RigParams, build_rig
+from tasks.body.rig import Poser, Rig, RigParams, build_rig, joint_transforms
 from tasks.body.silhouette import FitView, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
 from tasks.camera import Camera
@@ -112,6 +112,12 @@ class EnergyParams(TaskParams):
     extent_weight: float = Field(default=30.0, ge=0, description=(
         "beyond the thesis: weight [px per px] of E_box, the thesis' E_h (Eq. 4.3) extended to all four sides "
         "of the silhouette's bounding box; a hand or foot the model does not reach costs more than its few pixels"))
+    reach_weight: float = Field(default=2000.0, ge=0, description=(
+        "beyond the thesis: weight [px per unit] of E_reach, an elbow or wrist behind the chest's frontal plane "
+        "(see the module doc); 0: off"))
+    reach_behind: float = Field(default=0.3, ge=0, le=1, description=(
+        "E_reach starts where the shoulder-to-elbow or shoulder-to-wrist direction points this far behind the "
+        "chest's frontal plane (the sine of the angle; 0.3: 17 degrees)"))
 
 
 class PoseFitParams(TaskParams):
@@ -182,6 +188,26 @@ class Target:
         return rasterise(uv, faces[a > 0], self.view.width, self.view.height, self.buf)
 
 
+_ARMS = tuple((INDEX[f"upperarm01.{s}"], INDEX[f"lowerarm01.{s}"], INDEX[f"wrist.{s}"]) for s in "LR")
+_CHEST = INDEX["spine01"]
+
+
+def reach_excess(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.ndarray, joints: np.ndarray,
+                 behind: float) -> float:
+    """E_reach before its weight: over both arms' elbow and wrist, how far the direction from
+    the shoulder points behind the chest's frontal plane beyond `behind` (sines, summed).
+    heads (J, 3) rest joint heads [m]; root_translation (3,) [m]; rotvecs (J, 3) [rad]; joints
+    (J, 3) the posed joint positions [m]."""
+    GR, _ = joint_transforms(heads, root_translation, rotvecs)
+    back = GR[_CHEST][:, 1]  # the chest's rest +Y (the body's back) in the world
+    total = 0.0
+    for shoulder, *ends in _ARMS:
+        d = joints[ends] - joints[shoulder]
+        b = d @ back / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        total += float(np.maximum(b - behind, 0.0).sum())
+    return total
+
+
 class PoseEnergy:
     """E_pose(x) for a pose space, rig and target; x_ref is the smoothing term's reference."""
 
@@ -224,6 +250,8 @@ class PoseEnergy:
         e_i = float(self.poser.penetration(posed).sum()) if self.p.gamma > 0 else 0.0
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
+        if self.p.reach_weight > 0:
+            e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind)
         if self.p.extent_weight > 0:
             x0, y0, w, h = cv2.boundingRect(sil)
             bx, by, bw, bh = self.target.box
