@@ -138,6 +138,7 @@ class PoseFitParams(TaskParams):
     polish: float = Field(default=1.0, gt=0, le=1, description="blocks: evaluations of the later sweeps, as a fraction of block_evals")
     straighten: bool = Field(default=True, description="blocks: also start each limb straightened (elbow, wrist, knee, ankle at rest) and keep the better")
     guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
+    hinge: bool = Field(default=True, description="blocks: after each sweep, the root refitted with the thighs kept in their world orientation (a hip hinge)")
 
 
 class InitialPoseParams(TaskParams):
@@ -342,7 +343,40 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 if best is None or e < best[0]:
                     best = (e, y)
             x[idx] = best[1]
+        if params.hinge:
+            x = _hip_hinge(energy, x, free, steps, params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))
     return x
+
+
+def _hip_hinge(energy: PoseEnergy, x: np.ndarray, free: set[int], steps: np.ndarray, evals: int) -> np.ndarray:
+    """The root's block again, with both thighs kept in their world orientation: the pelvis
+    tilts over planted legs (a forward fold, a lunge) instead of tilting the whole body, which
+    no single block can do (the root tilts the legs, the legs cannot move the pelvis)."""
+    space = energy.space
+    root = space.indices("root")
+    thighs = [space.indices(f"upperleg01.{s}") for s in "LR"]
+    idx = np.asarray([i for i in (*range(space.n_trans), *root) if i in free])
+    if not set(root) <= free or not all(set(t) <= free for t in thighs):
+        return x
+    # rotations in the root and thigh groups are plain rotation vectors (full axes, one joint)
+    r_root = Rotation.from_rotvec(x[root])
+    world = [r_root * Rotation.from_rotvec(x[t]) for t in thighs]
+
+    def sub(y: np.ndarray) -> float:
+        z = x.copy()
+        z[idx] = y
+        inv = Rotation.from_rotvec(z[root]).inv()
+        for t, g in zip(thighs, world):
+            z[t] = (inv * g).as_rotvec()
+        return energy(z)
+
+    y = _nelder_mead(sub, x[idx], steps[idx], maxfev=evals)
+    z = x.copy()
+    z[idx] = y
+    inv = Rotation.from_rotvec(z[root]).inv()
+    for t, g in zip(thighs, world):
+        z[t] = (inv * g).as_rotvec()
+    return z if energy(z) <= energy(x) else x
 
 
 # --------------------------------------------------------------------------------------
