@@ -211,6 +211,46 @@ def test_reach_prior_breaks_the_forward_backward_mirror(rig):
     assert back(x["backward"]) < back(x["forward"])
 
 
+def test_hip_hinge_tilts_the_pelvis_over_planted_legs(rig):
+    """Seen from the side, a body folded 20 degrees at the hips: from upright, the hinge step
+    finds the pelvis' tilt with the thighs' world orientation unchanged, where the root's
+    own block (which tilts the legs with it) cannot."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseEnergy, PoseFitParams, Target, _hip_hinge, _nelder_mead, _steps
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+    from tasks.synth.recipes import look_at
+
+    w, h = 480, 360
+    R, t = look_at(np.array([-5.0, -0.5, 1.0]), np.array([0.0, 0.0, 0.9]))
+    f = (w / 2) / np.tan(np.radians(22.5))
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    cam = Camera(K=K[None].repeat(2, 0), R=R[None].repeat(2, 0), t=t[None].repeat(2, 0), width=w, height=h)
+    r = np.zeros((J, 3))
+    r[0] = (0.35, 0, 0)
+    r[INDEX["upperleg01.L"]] = r[INDEX["upperleg01.R"]] = (-0.35, 0, 0)
+    poser = Poser(rig)
+    space = make_space(rig.heads, floor=True)
+    en = PoseEnergy(rig, poser, space, Target(_truth_mask(rig, cam, 1, np.zeros(3), r), cam, 1, h), EnergyParams(fit_height=h), None)
+    x0 = space.from_pose(np.zeros(3), np.zeros((J, 3)))
+    steps = _steps(space, PoseFitParams(frame=1))
+    x = _hip_hinge(en, x0, set(range(space.size)), steps, 60)
+    root = space.indices("root")
+    assert abs(x[root][0] - 0.35) < 0.05 and en(x) < 0.2 * en(x0)
+    for s in "LR":
+        thigh = Rotation.from_rotvec(x[root]) * Rotation.from_rotvec(x[space.indices(f"upperleg01.{s}")])
+        assert thigh.magnitude() < 1e-9
+    idx = np.asarray([*range(space.n_trans), *root])
+
+    def root_block(y):
+        z = x0.copy()
+        z[idx] = y
+        return en(z)
+
+    assert root_block(_nelder_mead(root_block, x0[idx], steps[idx], maxfev=60)) > 3 * en(x)
+
+
 def test_shape_estimation_recovers_stature(body):
     """A tall heavy body's silhouette from the average body in the right pose: the MACRO
     stage finds its stature (E_h) and lowers E_shape."""
