@@ -275,7 +275,6 @@ def test_pose_fit_recovers_a_perturbed_pose(rig, method):
     optimiser, deterministically, and the blocks find the raised arm."""
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
     from tasks.body.rig import Poser
-    from tasks.metrics import mpjpe
 
     cam = _camera(640, 480)
     r_prev = np.zeros((J, 3), np.float32)
