@@ -362,20 +362,15 @@ def _hip_hinge(energy: PoseEnergy, x: np.ndarray, free: set[int], steps: np.ndar
     r_root = Rotation.from_rotvec(x[root])
     world = [r_root * Rotation.from_rotvec(x[t]) for t in thighs]
 
-    def sub(y: np.ndarray) -> float:
+    def place(y: np.ndarray) -> np.ndarray:
         z = x.copy()
         z[idx] = y
         inv = Rotation.from_rotvec(z[root]).inv()
         for t, g in zip(thighs, world):
             z[t] = (inv * g).as_rotvec()
-        return energy(z)
+        return z
 
-    y = _nelder_mead(sub, x[idx], steps[idx], maxfev=evals)
-    z = x.copy()
-    z[idx] = y
-    inv = Rotation.from_rotvec(z[root]).inv()
-    for t, g in zip(thighs, world):
-        z[t] = (inv * g).as_rotvec()
+    z = place(_nelder_mead(lambda y: energy(place(y)), x[idx], steps[idx], maxfev=evals))
     return z if energy(z) <= energy(x) else x
 
 

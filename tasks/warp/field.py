@@ -313,19 +313,16 @@ def smooth_warp(warps: list[WarpField], layer: GarmentLayer, mask: np.ndarray, p
     if me is None or layer.frame != t:
         raise InputError(f"smooth_warp: frame {t} got the warps of frames {[w.frame for w in warps]} and the layer of {layer.frame}")
     box = me.box
+    ks = [float(np.exp(-0.5 * ((w.frame - t) / params.sigma) ** 2)) for w in warps]  # Gaussian weights in time
     acc = np.zeros(me.field.shape, np.float32)
-    wsum = 0.0
-    for w in warps:
-        k = float(np.exp(-0.5 * ((w.frame - t) / params.sigma) ** 2))
+    for k, w in zip(ks, warps):
         acc += k * _paste(w.silhouette.astype(np.float32), w.box, box)
-        wsum += k
-    sil = acc / wsum
+    sil = acc / sum(ks)
     gate = 1.0
     if params.gate:
-        # the share of the neighbouring frames (Gaussian weights) where the motion correction
-        # did not put more of the garment outside the actor: a correction that works against
-        # the silhouette (flow dragged off by fast limbs or loose clothes) fades out smoothly
-        ks = [float(np.exp(-0.5 * ((w.frame - t) / params.sigma) ** 2)) for w in warps]
+        # the share of the neighbouring frames where the motion correction did not put more
+        # of the garment outside the actor: a correction that works against the silhouette
+        # (flow dragged off by fast limbs or loose clothes) fades out smoothly
         ok = [float(w.outside_motion <= w.outside_before + params.tolerance) for w in warps]
         gate = float(np.dot(ks, ok) / np.sum(ks))
     mot = me.motion.astype(np.float32) * np.float32(gate)
