@@ -18,10 +18,12 @@ help:
 setup: $(STAMP)
 
 # torch first and pinned: later stages need it, and a plain requirement would pull a CUDA build
-$(STAMP): pyproject.toml
+# mediapipe without its requirements: see the note in pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check torch==2.13.0
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps mediapipe==0.10.14
 	touch $(STAMP)
 
 lint: setup

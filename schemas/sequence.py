@@ -122,6 +122,10 @@ class BodySpec(_Model):
         default="blocks", description="pose optimiser: Nelder-Mead per block of the kinematic tree, or the thesis' one simplex over all DOF")
     truth_init: bool = Field(
         default=False, description="synthetic sequences: start from the true pose at the initial-pose frames (an upper bound, for evaluation)")
+    keypoints: bool = Field(default=True, description=(
+        "also fit each frame's body keypoints, found by a learned 2D/3D pose detector (BlazePose): they tell a limb "
+        "in front from one behind and the body's front from its back, which a silhouette cannot; false: silhouettes "
+        "alone, as the thesis"))
 
 
 class LightSpec(_Model):

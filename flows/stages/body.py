@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from flows.graph import Node, Out
+from flows.graph import Node, Out, Resource
 from flows.media import write_png
 from flows.stages import Context
 from flows.stages.synth import BODY
@@ -36,6 +36,7 @@ from tasks.body.fit import (
     reference_pose,
     truth_initial_pose,
 )
+from tasks.body.keypoints import DetectorConfig, KeypointParams, Keypoints, detect_keypoints, load_pose_detector
 from tasks.body.rig import Rig, RigParams
 from tasks.camera import Camera
 
@@ -43,6 +44,7 @@ STAGE = "body"
 from tasks.synth.poses import POSES
 
 HOW = f"give one with `reclothe edit pose SEQ --frame N --preset NAME` (presets: {', '.join(sorted(POSES))})"
+DETECTOR = Resource(load_pose_detector, DetectorConfig(), packages=("mediapipe",))
 #: a frame whose fitted silhouette overlaps the actor's mask less than this is flagged
 DIVERGED_IOU = 0.8
 
@@ -94,6 +96,15 @@ def build(ctx: Context) -> bool:
         ctx.blocked[STAGE] = f"sequence {seq.name!r} has no initial pose (a pose keyframe with a preset); {HOW}"
         return False
     guides = {e.frame: e for e in edits if e.preset is None}
+    kps: dict[int, Out] = {}
+    if seq.spec.body.keypoints:
+        for f in indices:
+            node = ctx.add(Node(f"body/keypoints/{f:06d}", detect_keypoints, STAGE, inputs={"frame": ing["frames"][f]},
+                                params=KeypointParams(frame=f), resources={"detector": DETECTOR}, frame=f))
+            kps[f] = Out(node.id)
+
+    def kp(f: int) -> dict[str, Out]:
+        return {"keypoints": kps[f]} if f in kps else {}
     energy = EnergyParams(floor=floor_of(ctx))
     method = seq.spec.body.method
     ref = anchors[0]
@@ -108,10 +119,10 @@ def build(ctx: Context) -> bool:
                                 params=TruthPoseParams(frame=a.frame), frame=a.frame))
         else:
             node = ctx.add(Node(f"body/initial/{a.frame:06d}", initial_pose, STAGE,
-                                inputs={"mask": masks[a.frame], "camera": camera}, edits={"edit": a},
+                                inputs={"mask": masks[a.frame], "camera": camera, **kp(a.frame)}, edits={"edit": a},
                                 params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
         inits[a.frame] = Out(node.id)
-    shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera},
+    shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera, **kp(ref.frame)},
                          params=ShapeFitParams(frame=ref.frame, energy=energy, **({} if seq.spec.body.micro else {"micro_evals": 0})),
                          resources={"body": BODY}))
     rig = ctx.add(Node("body/rig", make_rig, STAGE, inputs={"fit": Out(shape.id)}, params=RigParams(), resources={"body": BODY}))
@@ -120,7 +131,7 @@ def build(ctx: Context) -> bool:
     fits: dict[int, Out] = {ref.frame: Out(ref_node.id)}
     for a in anchors[1:]:  # a later initial pose: its preset pinned, its root refined on the fitted body
         node = ctx.add(Node(f"body/pose/{a.frame:06d}", fit_pose, STAGE,
-                            inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame]},
+                            inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame], **kp(a.frame)},
                             edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, method=method, guide_frame=a.frame), frame=a.frame))
         fits[a.frame] = Out(node.id)
     for chain in pose_chains(indices, [a.frame for a in anchors]):
@@ -132,7 +143,7 @@ def build(ctx: Context) -> bool:
             g = (min(ahead) if forward else max(ahead)) if ahead else None
             node = ctx.add(Node(
                 f"body/pose/{f:06d}", fit_pose, STAGE,
-                inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": prev},
+                inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": prev, **kp(f)},
                 edits={"guide": guides[g]} if g is not None else {},
                 params=PoseFitParams(frame=f, energy=energy, method=method, guide_frame=g), frame=f,
             ))
@@ -147,7 +158,7 @@ def build(ctx: Context) -> bool:
                          inputs={"body": bodies[f], "rig": Out(rig.id), "camera": camera}, params=SilhouetteParams(frame=f), frame=f))
         sils[f] = Out(s.id)
     ctx.outputs[STAGE] = {"shape": Out(shape.id), "rig": Out(rig.id), "fits": fits, "bodies": bodies, "silhouettes": sils,
-                          "anchors": [a.frame for a in anchors], "guides": sorted(guides), "reference": ref.frame}
+                          "anchors": [a.frame for a in anchors], "guides": sorted(guides), "reference": ref.frame, "keypoints": kps}
     return True
 
 
@@ -206,10 +217,27 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     return [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json", d / "fit_sheet.png"]
 
 
+def _keypoint_px(cam: Camera, kps: dict[int, Keypoints], joints: dict[int, np.ndarray]) -> float | None:
+    """Median distance [px, source resolution] between the detected landmarks (visibility
+    >= 0.5) and the projections of the matching joints."""
+    from tasks.body.joints import INDEX
+    from tasks.body.keypoints import JOINT_LANDMARKS, joint_uv
+    from tasks.body.silhouette import fit_view
+
+    idx = [INDEX[j] for j, _ in JOINT_LANDMARKS]
+    d = []
+    for f, k in kps.items():
+        uv, vis = joint_uv(k)
+        proj, _ = fit_view(cam, f, cam.height).project(np.asarray(joints[f], np.float64)[idx])
+        d += list(np.linalg.norm(proj - uv, axis=1)[vis >= 0.5])
+    return round(float(np.median(d)), 2) if d else None
+
+
 def metrics(ctx: Context) -> dict[str, float] | None:
     from tasks.body.export import shape_errors
     from tasks.metrics import joint_angle_errors_deg, mask_iou, mpjpe, pa_mpjpe
     from tasks.body.joints import MAJOR_JOINTS
+    from tasks.synth.frame import BodyFrame
 
     o = ctx.outputs[STAGE]
     seg = ctx.outputs["segment"]
@@ -233,14 +261,24 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "pose_edits": len(o["guides"]),
         **{f"shape.{k}": v for k, v in shape.shape.macro.items()},
         "shape.micro_changes": len([v for v in shape.shape.micro.values() if v]),
+        "keypoints": bool(o["keypoints"]),
     }
     synth = ctx.outputs.get("synth")
+    cam: Camera = ctx.read(ctx.outputs["ingest"]["camera"], Camera)
+    kps = {f: ctx.read(o["keypoints"][f], Keypoints) for f in frames if f in o["keypoints"]}
+    if kps:
+        out["keypoints.frames_found"] = sum(k.found for k in kps.values())
+        # median landmark distances [px]: the fitted joints' (how closely the fit follows them) and,
+        # on synthetic sequences, the true joints' (how good the detector is); absent when none was found
+        fitted = {f: ctx.read(o["bodies"][f], FittedBody).joints for f in kps}
+        px = {"fit_px_median": _keypoint_px(cam, kps, fitted)}
+        if synth is not None:
+            px["detector_px_median"] = _keypoint_px(cam, kps, {f: ctx.read(synth["bodies"][f], BodyFrame).joints for f in kps})
+        out |= {f"keypoints.{k}": v for k, v in px.items() if v is not None}
     if synth is None:
         return out
     truth = {f: ctx.read(synth["masks"][f], np.ndarray) for f in frames}
     iou_gt = [mask_iou(sil[f], truth[f]) for f in frames]
-    from tasks.synth.frame import BodyFrame
-
     gt = {f: ctx.read(synth["bodies"][f], BodyFrame) for f in frames}
     bodies = {f: ctx.read(o["bodies"][f], FittedBody) for f in frames}
     mp = [mpjpe(bodies[f].joints, gt[f].joints) for f in frames]

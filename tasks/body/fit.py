@@ -33,6 +33,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, J, joint_index, within_limits
+from tasks.body.keypoints import Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
 from tasks.body.rig import Poser, Rig, RigParams, build_rig, joint_transforms
 from tasks.body.silhouette import FitView, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
@@ -118,6 +119,17 @@ class EnergyParams(TaskParams):
     reach_behind: float = Field(default=0.3, ge=0, le=1, description=(
         "E_reach starts where the shoulder-to-elbow or shoulder-to-wrist direction points this far behind the "
         "chest's frontal plane (the sine of the angle; 0.3: 17 degrees)"))
+    keypoint_weight: float = Field(default=2.0, ge=0, description=(
+        "beyond the thesis: weight of E_kp, the detected 2D keypoints (tasks/body/keypoints.py) [px per px²]; "
+        "0: off. Used only where the frame has keypoints"))
+    keypoint_sigma: float = Field(default=10.0, gt=0, description="E_kp's robust scale σ [px at the fitting resolution]: a joint costs at most σ²")
+    keypoint_min_visibility: float = Field(default=0.5, ge=0, le=1, description="landmarks the detector sees less surely than this are ignored")
+    depth_weight: float = Field(default=3000.0, ge=0, description=(
+        "beyond the thesis: weight of E_depth, the detector's front/back order of the limbs about the hips [px per m]; 0: off"))
+    depth_min: float = Field(default=0.15, ge=0, description="E_depth orders only landmarks this far [m] in front of or behind the hips")
+    depth_share: float = Field(default=0.5, ge=0, le=2, description=(
+        "E_depth asks the fitted joint to lie at least this share of the detector's depth on the same side "
+        "(its depths run about half the true ones)"))
 
 
 class PoseFitParams(TaskParams):
@@ -168,7 +180,8 @@ class ShapeFitParams(TaskParams):
 class Target:
     """The actor's silhouette at the fitting resolution and the camera that sees it."""
 
-    def __init__(self, mask: np.ndarray, camera: Camera, frame: int, fit_height: int) -> None:
+    def __init__(self, mask: np.ndarray, camera: Camera, frame: int, fit_height: int,
+                 keypoints: Keypoints | None = None, energy: "EnergyParams | None" = None) -> None:
         m = np.asarray(mask)
         if m.shape != (camera.height, camera.width):
             raise InputError(f"mask of frame {frame}: expected shape ({camera.height}, {camera.width}), got {m.shape}")
@@ -180,6 +193,14 @@ class Target:
         self.extent = ext
         self.box = np.asarray(cv2.boundingRect(self.mask), np.float64)  # x, y, w, h
         self.buf = np.zeros_like(self.mask)
+        self.keypoints: KeypointTerms | None = None
+        if keypoints is not None:
+            if (keypoints.width, keypoints.height) != (camera.width, camera.height):
+                raise InputError(f"keypoints of frame {frame}: found on a {keypoints.width}x{keypoints.height} image, "
+                                 f"the camera is {camera.width}x{camera.height}")
+            p = energy or EnergyParams()
+            kt = KeypointTerms(keypoints, self.view.scale, p.keypoint_sigma, p.keypoint_min_visibility, p.depth_min, p.depth_share)
+            self.keypoints = kt if kt.active else None
 
     def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
         uv, _ = self.view.project(points)
@@ -253,6 +274,10 @@ class PoseEnergy:
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
         if self.p.reach_weight > 0:
             e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind)
+        kt = self.target.keypoints
+        if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0):
+            uv, z = self.target.view.project(posed.joints)
+            e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
         if self.p.extent_weight > 0:
             x0, y0, w, h = cv2.boundingRect(sil)
             bx, by, bw, bh = self.target.box
@@ -474,13 +499,15 @@ def _stature_phenotype(body: BodyModel, target: Target, floor: bool, rig_params:
 
 
 @task(version=1)
-def initial_pose(mask: np.ndarray, camera: Camera, body: BodyModel, edit: PoseKeyframe, params: InitialPoseParams) -> PoseFit:
+def initial_pose(mask: np.ndarray, camera: Camera, body: BodyModel, edit: PoseKeyframe, params: InitialPoseParams,
+                 keypoints: Keypoints | None = None) -> PoseFit:
     """Φα at `params.frame`: the edit's pose on the average body scaled to the actor's
     height, its root placed, turned (`yaw_steps` candidates about the vertical, the best
-    three refined, unless the edit gives the root rotation) and refined to the silhouette.
+    three refined, unless the edit gives the root rotation) and refined to the silhouette
+    (and to the frame's keypoints, when given: they tell the body's front from its back).
     mask: (H, W) bool at the camera's size."""
     t0 = time.perf_counter()
-    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    target = Target(mask, camera, params.frame, params.energy.fit_height, keypoints, params.energy)
     rig = build_rig(body, _stature_phenotype(body, target, params.energy.floor, params.rig), params.rig)
     poser = Poser(rig)
     space = make_space(rig.heads, params.energy.floor)
@@ -591,14 +618,16 @@ class ShapeEnergy:
 
 
 @task(version=1)
-def estimate_shape(init: PoseFit, mask: np.ndarray, camera: Camera, body: BodyModel, params: ShapeFitParams) -> ShapeFit:
+def estimate_shape(init: PoseFit, mask: np.ndarray, camera: Camera, body: BodyModel, params: ShapeFitParams,
+                   keypoints: Keypoints | None = None) -> ShapeFit:
     """The body shape at the reference frame: MACRO phenotypes, the pose refined, MICRO local
-    changes, the pose refined again. mask: (H, W) bool at the camera's size."""
+    changes, the pose refined again (to the silhouette and, when given, the frame's
+    keypoints). mask: (H, W) bool at the camera's size."""
     t0 = time.perf_counter()
     unknown = [k for k in params.micro if k not in body.config.micro]
     if unknown:
         raise InputError(f"shape micro parameters {unknown} are not in the body model's local changes")
-    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    target = Target(mask, camera, params.frame, params.energy.fit_height, keypoints, params.energy)
     shape = _stature_phenotype(body, target, params.energy.floor, params.rig)
     pose = init.pose()
     rig = build_rig(body, shape, params.rig)
@@ -670,15 +699,16 @@ def _guide(space: PoseSpace, edit: PoseKeyframe | None) -> dict[int, float]:
 
 @task(version=1)
 def fit_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, params: PoseFitParams,
-             guide: PoseKeyframe | None = None) -> PoseFit:
+             guide: PoseKeyframe | None = None, keypoints: Keypoints | None = None) -> PoseFit:
     """The pose of frame `params.frame`, started from the neighbouring frame's `prev`.
 
     With `guide`, a keyframe edit at `params.guide_frame` (this frame or one further along the
     chain), the joints it names are steered towards it: the smoothing term's reference for
     them is the linear interpolation between `prev` and the keyframe, reaching the keyframe
-    at its frame, where they are pinned (thesis §4.4). mask: (H, W) bool."""
+    at its frame, where they are pinned (thesis §4.4). With `keypoints`, the frame's detected
+    landmarks add E_kp and E_depth (tasks/body/keypoints.py). mask: (H, W) bool."""
     t0 = time.perf_counter()
-    target = Target(mask, camera, params.frame, params.energy.fit_height)
+    target = Target(mask, camera, params.frame, params.energy.fit_height, keypoints, params.energy)
     poser = Poser(rig)
     space = make_space(rig.heads, params.energy.floor)
     x_prev = space.from_pose(prev.root_translation, prev.rotvecs)

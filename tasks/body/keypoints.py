@@ -1,0 +1,190 @@
+"""2D and 3D body keypoints from a learned detector, and the pose-energy terms they give.
+
+Beyond the thesis: a silhouette cannot tell a limb in front of the body from the same limb
+behind it, nor which way the body turns about the vertical. MediaPipe's BlazePose (the pose
+landmarker whose model ships inside the `mediapipe` 0.10.14 wheel; nothing is downloaded)
+finds 33 landmarks per frame: image positions with a visibility, and hip-centred 3D positions
+in metres in the camera's axes ("world landmarks": x right, y down, z away from the camera).
+Two terms use them:
+
+- E_kp (2D): Σ_j c_j σ² d_j² / (d_j² + σ²) over the shoulders, elbows, wrists, hips, knees
+  and ankles, d_j the distance [px at the fitting resolution] between the fitted joint's
+  projection and its landmark, c_j the landmark's visibility (0 below `min_visibility`).
+  Geman-McClure: ~d² near the landmark, at most σ² per joint, so a mis-detected or
+  swapped limb costs a bounded amount instead of dragging the body.
+- E_depth (ordinal depth): the detector's depths are too shallow (about half the true ones
+  on our synthetic sequences) but their signs are right where they are large. For an elbow,
+  wrist, knee, ankle or shoulder whose landmark lies more than `depth_min` [m] in front of
+  or behind the hips' centre, the fitted joint must lie at least `depth_share` of that on
+  the same side: Σ_j max(0, share |m_j| - sign(m_j) (z_j - z_hips)) [m].
+
+Joint <-> landmark: anny's upperarm01 (shoulder), lowerarm01 (elbow), wrist, upperleg01
+(hip), lowerleg01 (knee) and foot (ankle) heads, .L being the actor's left as in BlazePose.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.body.joints import INDEX
+
+log = logging.getLogger(__name__)
+
+#: BlazePose's 33 landmarks.
+LANDMARKS: tuple[str, ...] = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
+    "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder", "right_shoulder", "left_elbow",
+    "right_elbow", "left_wrist", "right_wrist", "left_pinky", "right_pinky", "left_index", "right_index",
+    "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+    "left_heel", "right_heel", "left_foot_index", "right_foot_index",
+)
+L = len(LANDMARKS)
+_LM = {n: i for i, n in enumerate(LANDMARKS)}
+
+#: (anny joint, BlazePose landmark) pairs E_kp compares.
+JOINT_LANDMARKS: tuple[tuple[str, str], ...] = tuple(
+    (f"{joint}.{s[0].upper()}", f"{s}_{lm}")
+    for s in ("left", "right")
+    for joint, lm in (("upperarm01", "shoulder"), ("lowerarm01", "elbow"), ("wrist", "wrist"),
+                      ("upperleg01", "hip"), ("lowerleg01", "knee"), ("foot", "ankle"))
+)
+_KP_JOINTS = np.asarray([INDEX[j] for j, _ in JOINT_LANDMARKS])
+_KP_MARKS = np.asarray([_LM[m] for _, m in JOINT_LANDMARKS])
+#: the subset whose depth relative to the hips E_depth orders (every pair but the hips)
+_DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.startswith("upperleg01")])
+_HIP_JOINTS = np.asarray([INDEX["upperleg01.L"], INDEX["upperleg01.R"]])
+_HIP_MARKS = np.asarray([_LM["left_hip"], _LM["right_hip"]])
+
+#: the pinned release: the last whose wheel carries the pose models (later ones download them)
+MEDIAPIPE = "mediapipe==0.10.14"
+INSTALL = (f"the keypoint detector needs {MEDIAPIPE}: `make setup` installs it "
+           f"(by hand: pip install --no-deps {MEDIAPIPE}), or set `body: {{keypoints: false}}` in the sequence's YAML "
+           "to fit from silhouettes alone, as the thesis does")
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """One frame's landmarks (BlazePose order, LANDMARKS): uv (L, 2) float32 [px, source
+    resolution, from the top-left corner]; visibility (L,) float32 in [0, 1] (all 0 when no
+    person was found); world (L, 3) float32 [m], hip-centred, camera axes (x right, y down,
+    z away from the camera); found; frame; width, height of the frame [px]."""
+
+    uv: np.ndarray
+    visibility: np.ndarray
+    world: np.ndarray
+    found: bool
+    frame: int
+    width: int
+    height: int
+
+    @classmethod
+    def none(cls, frame: int, width: int, height: int) -> "Keypoints":
+        return cls(uv=np.zeros((L, 2), np.float32), visibility=np.zeros(L, np.float32), world=np.zeros((L, 3), np.float32),
+                   found=False, frame=frame, width=width, height=height)
+
+
+class DetectorConfig(TaskParams):
+    """BlazePose as a per-worker resource (the full model; one image at a time, no tracking
+    between frames, so every frame's result depends on that frame alone)."""
+
+    min_detection_confidence: float = Field(default=0.5, gt=0, lt=1)
+
+
+class PoseDetector:
+    """MediaPipe's pose solution in static-image mode."""
+
+    def __init__(self, config: DetectorConfig) -> None:
+        try:
+            from mediapipe.python.solutions import pose as mp_pose
+        except ImportError as e:
+            raise InputError(f"{INSTALL} ({e})") from None
+        self.config = config
+        self._pose = mp_pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=False,
+                                  min_detection_confidence=config.min_detection_confidence)
+
+    def detect(self, rgb: np.ndarray, frame: int) -> Keypoints:
+        h, w = rgb.shape[:2]
+        res = self._pose.process(np.ascontiguousarray(rgb))
+        if res.pose_landmarks is None or res.pose_world_landmarks is None:
+            return Keypoints.none(frame, w, h)
+        lm = res.pose_landmarks.landmark
+        wl = res.pose_world_landmarks.landmark
+        return Keypoints(
+            uv=np.asarray([[p.x * w, p.y * h] for p in lm], np.float32),
+            visibility=np.clip(np.asarray([p.visibility for p in lm], np.float32), 0, 1),
+            world=np.asarray([[p.x, p.y, p.z] for p in wl], np.float32),
+            found=True, frame=frame, width=w, height=h,
+        )
+
+
+def load_pose_detector(config: DetectorConfig) -> PoseDetector:
+    """The resource factory flows use (one detector per worker process)."""
+    return PoseDetector(config)
+
+
+class KeypointParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+@task(version=1, libraries=("mediapipe",))
+def detect_keypoints(frame: np.ndarray, detector: PoseDetector, params: KeypointParams) -> Keypoints:
+    """BlazePose landmarks of one frame. frame: (H, W, 3) uint8 RGB. A frame without a
+    person gives `found=False` and zero visibilities (the fit then uses its silhouette only)."""
+    im = np.asarray(frame)
+    if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+        raise InputError(f"frame {params.frame}: keypoints need an (H, W, 3) uint8 RGB image, got {im.shape} {im.dtype}")
+    return detector.detect(im, params.frame)
+
+
+# --------------------------------------------------------------------------------------
+# the energy terms
+class KeypointTerms:
+    """E_kp and E_depth of one frame at the fitting resolution (see the module doc).
+
+    keypoints: the frame's landmarks; scale: fitting / source pixels; sigma [px],
+    min_visibility, depth_min [m], depth_share as in EnergyParams."""
+
+    def __init__(self, keypoints: Keypoints, scale: float, sigma: float, min_visibility: float,
+                 depth_min: float, depth_share: float) -> None:
+        vis = np.asarray(keypoints.visibility, np.float64)
+        c = vis[_KP_MARKS] if keypoints.found else np.zeros(len(_KP_MARKS))
+        self.conf = np.where(c >= min_visibility, c, 0.0)
+        self.uv = np.asarray(keypoints.uv, np.float64)[_KP_MARKS] * scale
+        self.s2 = float(sigma) ** 2
+        world = np.asarray(keypoints.world, np.float64)
+        m = world[_KP_MARKS[_DEPTH], 2] - world[_HIP_MARKS, 2].mean()
+        hips_seen = keypoints.found and bool((vis[_HIP_MARKS] >= min_visibility).all())
+        use = hips_seen & (self.conf[_DEPTH] > 0) & (np.abs(m) > depth_min)
+        self.depth_idx = _DEPTH[use]
+        self.depth_need = depth_share * np.abs(m[use])
+        self.depth_sign = np.sign(m[use])
+        self.active = bool(self.conf.any())
+
+    def reprojection(self, joints_uv: np.ndarray) -> float:
+        """E_kp [px²]: joints_uv (J, 3)->(J, 2) projections of all major joints [px, fitting res]."""
+        d2 = ((joints_uv[_KP_JOINTS] - self.uv) ** 2).sum(axis=1)
+        return float((self.conf * self.s2 * d2 / (d2 + self.s2)).sum())
+
+    def depth_order(self, joints_depth: np.ndarray) -> float:
+        """E_depth [m]: joints_depth (J,) camera depths of all major joints [m]."""
+        if not len(self.depth_idx):
+            return 0.0
+        rel = joints_depth[_KP_JOINTS[self.depth_idx]] - joints_depth[_HIP_JOINTS].mean()
+        return float(np.maximum(0.0, self.depth_need - self.depth_sign * rel).sum())
+
+
+def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
+    """((len(JOINT_LANDMARKS), 2) [px], (len(JOINT_LANDMARKS),) visibility): the landmarks
+    E_kp compares, in JOINT_LANDMARKS order."""
+    return np.asarray(keypoints.uv)[_KP_MARKS], np.asarray(keypoints.visibility)[_KP_MARKS] * keypoints.found
+
+
+__all__ = ["DetectorConfig", "JOINT_LANDMARKS", "KeypointParams", "KeypointTerms", "Keypoints", "LANDMARKS", "PoseDetector",
+           "detect_keypoints", "joint_uv", "load_pose_detector"]

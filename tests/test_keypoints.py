@@ -1,0 +1,147 @@
+"""Body keypoints: the detector task on real pixels, and the E_kp / E_depth terms on
+landmarks made here from a known pose (their values, robustness, and the ambiguities of a
+silhouette they resolve)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.edits import PoseKeyframe
+from schemas.errors import InputError
+from tasks.body.joints import INDEX, J
+from tasks.body.keypoints import JOINT_LANDMARKS, LANDMARKS, Keypoints
+from tasks.camera import Camera
+from tests.test_body_fit import _camera, _truth_mask, rig  # noqa: F401  (rig: the module's fixture)
+
+
+def _landmarks(rig, cam: Camera, frame: int, t: np.ndarray, r: np.ndarray, depth_scale: float = 0.5) -> Keypoints:
+    """What a perfect detector would report for the body in pose (t, r): the joints' pixels at
+    the camera's resolution, and their hip-centred camera-axis positions with the depth
+    shrunk by `depth_scale`, as BlazePose's come out."""
+    from tasks.body.rig import Poser
+    from tasks.body.silhouette import fit_view
+
+    joints = Poser(rig).pose(t, r).joints.astype(np.float64)
+    joints[:, 2] -= Poser(rig).pose(t, r).proxy[:, 2].min()  # on the floor, as _truth_mask puts the mesh
+    view = fit_view(cam, frame, cam.height)
+    uv, _ = view.project(joints)
+    camxyz = joints @ view.R.T + view.t
+    hips = camxyz[[INDEX["upperleg01.L"], INDEX["upperleg01.R"]]].mean(axis=0)
+    out_uv = np.zeros((len(LANDMARKS), 2), np.float32)
+    world = np.zeros((len(LANDMARKS), 3), np.float32)
+    vis = np.zeros(len(LANDMARKS), np.float32)
+    for j, m in JOINT_LANDMARKS:
+        k = LANDMARKS.index(m)
+        out_uv[k] = uv[INDEX[j]]
+        world[k] = (camxyz[INDEX[j]] - hips) * [1, 1, depth_scale]
+        vis[k] = 0.99
+    return Keypoints(uv=out_uv, visibility=vis, world=world, found=True, frame=frame, width=cam.width, height=cam.height)
+
+
+def test_detector_task_validates_its_frame_and_reports_an_empty_one():
+    from tasks.body.keypoints import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
+
+    det = load_pose_detector(DetectorConfig())
+    with pytest.raises(InputError, match=r"frame 4: keypoints need an \(H, W, 3\) uint8 RGB image, got \(40, 60\)"):
+        detect_keypoints(np.zeros((40, 60), np.uint8), det, KeypointParams(frame=4))
+    k = detect_keypoints(np.full((144, 256, 3), 90, np.uint8), det, KeypointParams(frame=2))
+    assert not k.found and not k.visibility.any() and (k.width, k.height, k.frame) == (256, 144, 2)
+
+
+def test_keypoint_reprojection_term_is_zero_at_the_truth_and_robust(rig):
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    r = np.zeros((J, 3))
+    r[INDEX["upperarm01.L"]] = (0, -0.9, 0)
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
+    params = EnergyParams(fit_height=360)
+    target = Target(mask, cam, 0, 360, kp, params)
+    kt = target.keypoints
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    en = PoseEnergy(rig, poser, space, target, params, None)
+    x = space.from_pose(np.zeros(3), r)
+    _, _, _, posed = en.pose(x)
+    uv, z = target.view.project(posed.joints)
+    assert kt.reprojection(uv) < 1e-6 and kt.depth_order(z) == 0.0
+    # one landmark 5 px off: Geman-McClure's c σ² d² / (d² + σ²); 1,000 px off: at most c σ²
+    wrist = [k for k, (j, _) in enumerate(JOINT_LANDMARKS) if j == "wrist.L"][0]
+    for d, expect in ((5.0, 0.99 * 100 * 25 / 125), (1000.0, 0.99 * 100 * 1e6 / (1e6 + 100))):
+        moved = uv.copy()
+        moved[INDEX["wrist.L"], 0] += d
+        assert kt.reprojection(moved) == pytest.approx(expect, rel=1e-4)
+    assert kt.reprojection(uv + 1e4) < len(JOINT_LANDMARKS) * 100
+    # the weights: E adds keypoint_weight * E_kp; landmarks seen less surely than the threshold do not count
+    off = PoseEnergy(rig, poser, space, Target(mask, cam, 0, 360), params, None)
+    far = x.copy()
+    far[space.indices("lowerarm01.L")[0]] += 0.6
+    assert en(far) - off(far) == pytest.approx(params.keypoint_weight * kt.reprojection(target.view.project(en.pose(far)[3].joints)[0]), rel=1e-6)
+    dim = Keypoints(uv=kp.uv, visibility=np.where(np.arange(len(LANDMARKS)) == LANDMARKS.index(JOINT_LANDMARKS[wrist][1]), 0.3, kp.visibility),
+                    world=kp.world, found=True, frame=0, width=480, height=360)
+    kt_dim = Target(mask, cam, 0, 360, dim, params).keypoints
+    moved = uv.copy()
+    moved[INDEX["wrist.L"], 0] += 30
+    assert kt_dim.reprojection(moved) < 1e-6 < kt.reprojection(moved)
+    # landmarks from another image size are refused; a frame without a person adds nothing
+    with pytest.raises(InputError, match="keypoints of frame 0: found on a 640x360 image, the camera is 480x360"):
+        Target(mask, cam, 0, 360, Keypoints.none(0, 640, 360), params)
+    assert Target(mask, cam, 0, 360, Keypoints.none(0, 480, 360), params).keypoints is None
+
+
+def test_depth_order_breaks_the_leg_in_front_or_behind_mirror(rig):
+    """Seen from the front, a leg swung forward and the same leg swung back have nearly the
+    same silhouette and the same 2D keypoints; the detector's depth order tells them apart."""
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+    from tasks.metrics import mask_iou
+
+    cam = _camera(480, 360)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    params = EnergyParams(fit_height=360)
+    pose, sil, kps, x = {}, {}, {}, {}
+    for name, sign in (("forward", -1.0), ("backward", 1.0)):
+        r = np.zeros((J, 3))
+        r[INDEX["upperleg01.L"]] = (sign * 0.7, 0, 0)  # -X swings the leg forward
+        pose[name] = r
+        sil[name] = _truth_mask(rig, cam, 0, np.zeros(3), r)
+        kps[name] = _landmarks(rig, cam, 0, np.zeros(3), r)
+        x[name] = space.from_pose(np.zeros(3), r)
+    assert mask_iou(sil["forward"], sil["backward"]) > 0.85
+    ankle = LANDMARKS.index("left_ankle")
+    assert kps["forward"].world[ankle, 2] < -0.15 < 0.15 < kps["backward"].world[ankle, 2]  # in front / behind the hips
+    for name, other in (("forward", "backward"), ("backward", "forward")):
+        target = Target(sil[name], cam, 0, 360, kps[name], params)
+        en = PoseEnergy(rig, poser, space, target, params, None)
+        no_depth = PoseEnergy(rig, poser, space, target, params.model_copy(update={"depth_weight": 0.0}), None)
+        # the 2D terms barely separate them; the depth order costs the mirrored leg decimetres
+        _, _, _, wrong = en.pose(x[other])
+        excess = target.keypoints.depth_order(target.view.project(wrong.joints)[1])
+        assert excess > 0.1
+        assert en(x[other]) - no_depth(x[other]) == pytest.approx(params.depth_weight * excess, rel=1e-6)
+        assert en(x[name]) == no_depth(x[name])
+        assert en(x[name]) < en(x[other])
+
+
+@pytest.mark.body
+def test_keypoints_tell_the_initial_pose_its_front_from_its_back(body, rig):
+    """An actor turned away from the camera casts almost the silhouette of one facing it; the
+    initial pose's search over turns about the vertical finds the back with its keypoints."""
+    from tasks.body.fit import EnergyParams, InitialPoseParams, initial_pose
+    from tasks.synth.poses import preset
+
+    cam = _camera(320, 240, frames=1)
+    r = preset("reach_left").astype(np.float64)
+    r[0] = (0, 0, np.pi - 0.3)  # facing away, a little turned
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
+    params = InitialPoseParams(frame=0, energy=EnergyParams(fit_height=240))
+    fit = initial_pose(mask, cam, body, PoseKeyframe(frame=0, preset="reach_left"), params, kp)
+    from scipy.spatial.transform import Rotation
+
+    err = (Rotation.from_rotvec(fit.rotvecs[0]) * Rotation.from_rotvec(r[0]).inv()).magnitude()
+    assert np.degrees(err) < 25
