@@ -12,7 +12,14 @@ from schemas.errors import InputError
 from tasks.body.joints import INDEX, J
 from tasks.body.keypoints import JOINT_LANDMARKS, LANDMARKS, Keypoints
 from tasks.camera import Camera
-from tests.test_body_fit import _camera, _truth_mask, rig  # noqa: F401  (rig: the module's fixture)
+from tests.test_body_fit import SHAPE, _camera, _truth_mask
+
+
+@pytest.fixture(scope="module")
+def rig(body):
+    from tasks.body.rig import RigParams, build_rig
+
+    return build_rig(body, SHAPE, RigParams())
 
 
 def _landmarks(rig, cam: Camera, frame: int, t: np.ndarray, r: np.ndarray, depth_scale: float = 0.5) -> Keypoints:
@@ -40,7 +47,7 @@ def _landmarks(rig, cam: Camera, frame: int, t: np.ndarray, r: np.ndarray, depth
 
 
 def test_detector_task_validates_its_frame_and_reports_an_empty_one():
-    from tasks.body.keypoints import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
+    from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
 
     det = load_pose_detector(DetectorConfig())
     with pytest.raises(InputError, match=r"frame 4: keypoints need an \(H, W, 3\) uint8 RGB image, got \(40, 60\)"):

@@ -36,7 +36,8 @@ from tasks.body.fit import (
     reference_pose,
     truth_initial_pose,
 )
-from tasks.body.keypoints import DetectorConfig, KeypointParams, Keypoints, detect_keypoints, load_pose_detector
+from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
+from tasks.body.keypoints import Keypoints
 from tasks.body.rig import Rig, RigParams
 from tasks.camera import Camera
 

@@ -18,24 +18,18 @@ Two terms use them:
   or behind the hips' centre, the fitted joint must lie at least `depth_share` of that on
   the same side: Σ_j max(0, share |m_j| - sign(m_j) (z_j - z_hips)) [m].
 
+The detector itself, a per-worker resource, is tasks/body/detector.py.
+
 Joint <-> landmark: anny's upperarm01 (shoulder), lowerarm01 (elbow), wrist, upperleg01
 (hip), lowerleg01 (knee) and foot (ankle) heads, .L being the actor's left as in BlazePose.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import Field
-
-from schemas.errors import InputError
-from schemas.params import TaskParams
-from schemas.task import task
 from tasks.body.joints import INDEX
-
-log = logging.getLogger(__name__)
 
 #: BlazePose's 33 landmarks.
 LANDMARKS: tuple[str, ...] = (
@@ -62,13 +56,6 @@ _DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.star
 _HIP_JOINTS = np.asarray([INDEX["upperleg01.L"], INDEX["upperleg01.R"]])
 _HIP_MARKS = np.asarray([_LM["left_hip"], _LM["right_hip"]])
 
-#: the pinned release: the last whose wheel carries the pose models (later ones download them)
-MEDIAPIPE = "mediapipe==0.10.14"
-INSTALL = (f"the keypoint detector needs {MEDIAPIPE}: `make setup` installs it "
-           f"(by hand: pip install --no-deps {MEDIAPIPE}), or set `body: {{keypoints: false}}` in the sequence's YAML "
-           "to fit from silhouettes alone, as the thesis does")
-
-
 @dataclass(frozen=True)
 class Keypoints:
     """One frame's landmarks (BlazePose order, LANDMARKS): uv (L, 2) float32 [px, source
@@ -88,59 +75,6 @@ class Keypoints:
     def none(cls, frame: int, width: int, height: int) -> "Keypoints":
         return cls(uv=np.zeros((L, 2), np.float32), visibility=np.zeros(L, np.float32), world=np.zeros((L, 3), np.float32),
                    found=False, frame=frame, width=width, height=height)
-
-
-class DetectorConfig(TaskParams):
-    """BlazePose as a per-worker resource (the full model; one image at a time, no tracking
-    between frames, so every frame's result depends on that frame alone)."""
-
-    min_detection_confidence: float = Field(default=0.5, gt=0, lt=1)
-
-
-class PoseDetector:
-    """MediaPipe's pose solution in static-image mode."""
-
-    def __init__(self, config: DetectorConfig) -> None:
-        try:
-            from mediapipe.python.solutions import pose as mp_pose
-        except ImportError as e:
-            raise InputError(f"{INSTALL} ({e})") from None
-        self.config = config
-        self._pose = mp_pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=False,
-                                  min_detection_confidence=config.min_detection_confidence)
-
-    def detect(self, rgb: np.ndarray, frame: int) -> Keypoints:
-        h, w = rgb.shape[:2]
-        res = self._pose.process(np.ascontiguousarray(rgb))
-        if res.pose_landmarks is None or res.pose_world_landmarks is None:
-            return Keypoints.none(frame, w, h)
-        lm = res.pose_landmarks.landmark
-        wl = res.pose_world_landmarks.landmark
-        return Keypoints(
-            uv=np.asarray([[p.x * w, p.y * h] for p in lm], np.float32),
-            visibility=np.clip(np.asarray([p.visibility for p in lm], np.float32), 0, 1),
-            world=np.asarray([[p.x, p.y, p.z] for p in wl], np.float32),
-            found=True, frame=frame, width=w, height=h,
-        )
-
-
-def load_pose_detector(config: DetectorConfig) -> PoseDetector:
-    """The resource factory flows use (one detector per worker process)."""
-    return PoseDetector(config)
-
-
-class KeypointParams(TaskParams):
-    frame: int = Field(ge=0)
-
-
-@task(version=1, libraries=("mediapipe",))
-def detect_keypoints(frame: np.ndarray, detector: PoseDetector, params: KeypointParams) -> Keypoints:
-    """BlazePose landmarks of one frame. frame: (H, W, 3) uint8 RGB. A frame without a
-    person gives `found=False` and zero visibilities (the fit then uses its silhouette only)."""
-    im = np.asarray(frame)
-    if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
-        raise InputError(f"frame {params.frame}: keypoints need an (H, W, 3) uint8 RGB image, got {im.shape} {im.dtype}")
-    return detector.detect(im, params.frame)
 
 
 # --------------------------------------------------------------------------------------
@@ -186,5 +120,4 @@ def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(keypoints.uv)[_KP_MARKS], np.asarray(keypoints.visibility)[_KP_MARKS] * keypoints.found
 
 
-__all__ = ["DetectorConfig", "JOINT_LANDMARKS", "KeypointParams", "KeypointTerms", "Keypoints", "LANDMARKS", "PoseDetector",
-           "detect_keypoints", "joint_uv", "load_pose_detector"]
+__all__ = ["JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "joint_uv"]
