@@ -428,6 +428,57 @@ def bench_fit(frames: int = 20) -> dict[str, float]:
     return out
 
 
+def bench_keypoints(frames: int = 3) -> dict[str, float]:
+    """The keypoint detector on one core, on yoga frames rendered at 1080p: keypoints.first_use_s
+    (MediaPipe's start: TFLite and its delegate) and keypoints.frame_s per frame; also
+    keypoints.px_median, the detected landmarks' median distance to the true joints [px]."""
+    import os
+
+    from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
+    from tasks.body.joints import INDEX
+    from tasks.body.keypoints import JOINT_LANDMARKS, joint_uv
+    from tasks.body.model import BodyModel
+    from tasks.body.silhouette import fit_view
+    from tasks.camera import Camera
+    from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, dress_rest, pose_frame, render_frame, rest_body
+    from tasks.synth.recipes import plan_sequence, yoga
+    from tasks.synth.scene import ClothingParams, RoomParams, build_room
+
+    body = BodyModel()
+    p = yoga()
+    plan = plan_sequence(p)
+    cam = Camera(K=plan.K, R=plan.R, t=plan.t, width=p.width, height=p.height)
+    rest = rest_body(body, ShapeParams(shape=p.shape))
+    clothing = dress_rest(rest, ClothingParams())
+    room = build_room(RoomParams())
+    shots = {}
+    for f in [40 + 90 * k for k in range(frames)]:
+        b = pose_frame(plan, body, PoseFrameParams(frame=f, shape=p.shape))
+        shots[f] = (render_frame(b, rest, clothing, room, plan, RenderFrameParams(frame=f, width=p.width, height=p.height)).rgb, b.joints)
+    affinity = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(affinity)})
+    try:
+        t0 = time.perf_counter()
+        det = load_pose_detector(DetectorConfig())
+        first = time.perf_counter() - t0
+        secs, dist = [], []
+        idx = [INDEX[j] for j, _ in JOINT_LANDMARKS]
+        for f, (rgb, joints) in shots.items():
+            t0 = time.perf_counter()
+            k = detect_keypoints(rgb, det, KeypointParams(frame=f))
+            secs.append(time.perf_counter() - t0)
+            uv, vis = joint_uv(k)
+            proj, _ = fit_view(cam, f, cam.height).project(joints[idx].astype(np.float64))
+            dist += list(np.linalg.norm(proj - uv, axis=1)[vis >= 0.5])
+    finally:
+        os.sched_setaffinity(0, affinity)
+    out = {"keypoints.first_use_s": round(first, 2), "keypoints.frame_s": round(float(np.median(secs)), 3),
+           "keypoints.px_median": round(float(np.median(dist)), 1) if dist else -1.0}
+    print(f"  keypoints: first use {out['keypoints.first_use_s']} s, {out['keypoints.frame_s']} s per 1080p frame, "
+          f"{out['keypoints.px_median']} px from the true joints", flush=True)
+    return out
+
+
 def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
     """The body stage of a whole sequence (segmented first) on 1 local worker, then on 2:
     body.<name>_1worker_s, _2workers_s, speedup_2workers (the chains from each initial pose
@@ -652,10 +703,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller graphs (a smoke run; numbers not comparable)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--output", type=Path, default=RESULTS)
-    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,body_sequence,light,cloth,augment",
+    ap.add_argument("--only", default="engine,body,synth,segment,markers,markers_train,fit,keypoints,body_sequence,light,cloth,augment",
                     help="comma-separated: engine, body (body + render + one segmented frame), synth, segment (a whole "
                          "sequence), markers (the per-frame marker pipeline), markers_train (training on markers_train), fit (initial "
-                         "pose, shape and pose fitting on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers), "
+                         "pose, shape and pose fitting on one core), keypoints (the pose detector on one core), body_sequence (the body stage of a whole sequence on 1 and 2 workers), "
                          "light (colour sampling, lights and albedo clustering on one core), cloth (garments simulated and "
                          "rendered on one core), augment (the whole pipeline from an empty store, then one pose edit)")
     ap.add_argument("--store", type=Path, default=None,
@@ -680,6 +731,8 @@ def main() -> None:
         results.update(bench_markers_training("markers_train-small" if a.quick else "markers_train", a.store))
     if "fit" in only:
         results.update(bench_fit(5 if a.quick else 20))
+    if "keypoints" in only:
+        results.update(bench_keypoints(2 if a.quick else 3))
     if "body_sequence" in only:
         results.update(bench_body_sequence("yoga-small" if a.quick else "yoga", a.store))
     if "light" in only:

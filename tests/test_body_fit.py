@@ -384,6 +384,7 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
     assert 0 < m["mpjpe_mm"] < 400 and m["pa_mpjpe_mm"] <= m["mpjpe_mm"] + 1e-6
     assert {"joint_angle_deg.root", "joint_angle_deg.lowerleg01.L", "shape.height"} <= set(m)
+    assert m["keypoints"] and 0 <= m["keypoints.frames_found"] <= 6
     assert all(isinstance(v, (int, float)) for v in m.values())  # `eval --json` is one flat object of numbers
     # a per-joint edit at frame 1 touches only the chain 0 -> 1, 2 (`status` says so before running)
     edited = anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}}\n"
@@ -391,6 +392,7 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
     assert {"body/pose/000001", "body/pose/000002"} <= stale
     assert not stale & {"body/pose/000003", "body/pose/000004", "body/pose/000005", "body/shape", "body/rig"}
+    assert not [s for s in stale if s.startswith("body/keypoints")]  # they depend on the frame alone
     ctx2, _, m2 = _run(_seq(tmp_path, edited), store)
     assert np.allclose(ctx2.read(ctx2.outputs["body"]["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
     assert m2["pose_edits"] == 1
@@ -517,6 +519,13 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     assert nodes["body/initial/000000"].task is truth_initial_pose
     assert nodes["body/initial/000000"].inputs["pose"].node == "synth/body/000000"
     assert nodes["body/pose/000001"].params.method == "nelder-mead"
+    # keypoints on by default: one detector node per frame feeding that frame's fit; off, none
+    assert nodes["body/pose/000002"].inputs["keypoints"].node == "body/keypoints/000002"
+    assert nodes["body/keypoints/000002"].inputs["frame"].node == ctx.outputs["ingest"]["frames"][2].node
+    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("method: nelder-mead", "method: nelder-mead, keypoints: false"))
+    ctx, _ = plan(sequences.load("u", d), store)
+    assert not [n for n in ctx.graph.nodes if n.startswith("body/keypoints")]
+    assert "keypoints" not in ctx.graph.nodes["body/pose/000002"].inputs
 
 
 def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body):

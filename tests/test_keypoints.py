@@ -142,13 +142,16 @@ def test_keypoints_tell_the_initial_pose_its_front_from_its_back(body, rig):
     from tasks.synth.poses import preset
 
     cam = _camera(320, 240, frames=1)
-    r = preset("reach_left").astype(np.float64)
+    r = preset("arms_up").astype(np.float64)
     r[0] = (0, 0, np.pi - 0.3)  # facing away, a little turned
     kp = _landmarks(rig, cam, 0, np.zeros(3), r)
     mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
     params = InitialPoseParams(frame=0, energy=EnergyParams(fit_height=240))
-    fit = initial_pose(mask, cam, body, PoseKeyframe(frame=0, preset="reach_left"), params, kp)
     from scipy.spatial.transform import Rotation
 
-    err = (Rotation.from_rotvec(fit.rotvecs[0]) * Rotation.from_rotvec(r[0]).inv()).magnitude()
-    assert np.degrees(err) < 25
+    def turn_error(keypoints) -> float:
+        fit = initial_pose(mask, cam, body, PoseKeyframe(frame=0, preset="arms_up"), params, keypoints)
+        return float(np.degrees((Rotation.from_rotvec(fit.rotvecs[0]) * Rotation.from_rotvec(r[0]).inv()).magnitude()))
+
+    assert turn_error(None) > 90  # the silhouette alone takes the front for the back
+    assert turn_error(kp) < 15

@@ -161,6 +161,11 @@ def test_yoga_small_end_to_end_preview(tmp_path, monkeypatch):
     res = CliRunner().invoke(app, ["eval", "yoga-small", "--sequences", str(ROOT / "sequences"), "--stage", "synth", "--json", "--scheduler", "sync"])
     m = json.loads(res.output)
     assert m["frames"] == 30 and m["joints_in_mask_frac"] > 0.95 and m["actor_luma_std"] > 1.0
+    # the keypoint detector finds the rendered actor on nearly every frame, within a few pixels of its true joints
+    res = CliRunner().invoke(app, ["eval", "yoga-small", "--sequences", str(ROOT / "sequences"), "--stage", "body", "--json", "--scheduler", "sync"])
+    m = json.loads(res.output)
+    assert m["keypoints.frames_found"] >= 27 and m["keypoints.detector_px_median"] < 6, m
+    assert (body / "keypoints.json").stat().st_size > 0
 
 
 def test_a_bvh_capture_drives_a_sequence(tmp_path):

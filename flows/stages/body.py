@@ -187,9 +187,9 @@ def _fit_stats(ctx: Context) -> tuple[list[int], dict[int, PoseFit]]:
 
 
 def export(ctx: Context, out_dir: Path) -> list[Path]:
-    """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json and
-    fit_sheet.png, sampled frames with the fitted body tinted green and the actor's mask
-    outlined red."""
+    """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json,
+    keypoints.json (the detector's landmarks, when used) and fit_sheet.png, sampled frames
+    with the fitted body tinted green and the actor's mask outlined red."""
     from tasks.body.export import camera_json, contact_sheet_overlay, motion_bvh, animated_gltf
 
     o = ctx.outputs[STAGE]
@@ -208,6 +208,16 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     (d / "shape.json").write_text(json.dumps(shape.shape.model_dump(mode="json"), indent=2))
     (d / "fits.json").write_text(json.dumps({str(f): {"iou_fit": fits[f].iou, "energy": round(fits[f].energy, 2),
                                                       "seconds": fits[f].seconds, "evaluations": fits[f].evaluations} for f in frames}, indent=1))
+    files = [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json"]
+    if o["keypoints"]:  # the detector's landmarks, for checking the fit or feeding other tools
+        kps = {f: ctx.read(o["keypoints"][f], Keypoints) for f in frames if f in o["keypoints"]}
+        from tasks.body.keypoints import LANDMARKS
+
+        (d / "keypoints.json").write_text(json.dumps({
+            "landmarks": list(LANDMARKS), "units": "uv: source pixels from the top-left corner; world: metres, hip-centred, camera axes",
+            "frames": {str(f): {"found": k.found, "uv": np.round(k.uv, 2).tolist(), "visibility": np.round(k.visibility, 3).tolist(),
+                                "world": np.round(k.world, 4).tolist()} for f, k in kps.items()}}))
+        files.append(d / "keypoints.json")
     from tasks.ingest.contact import sample_frames
 
     shown = sample_frames(frames)
@@ -215,7 +225,7 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
                                   [ctx.read(o["silhouettes"][f], np.ndarray) for f in shown], shown,
                                   [ctx.read(ctx.outputs["segment"]["masks"][f], np.ndarray) for f in shown])
     write_png(d / "fit_sheet.png", sheet)
-    return [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json", d / "fit_sheet.png"]
+    return [*files, d / "fit_sheet.png"]
 
 
 def _keypoint_px(cam: Camera, kps: dict[int, Keypoints], joints: dict[int, np.ndarray]) -> float | None:

@@ -9,6 +9,11 @@
 - `fit_pose`: per frame E_pose = E_s + β E_t + γ E_i (Eq. 4.4-4.6) from the neighbouring
   frame's pose (§4.3), the joints a keyframe edit pins guided towards it (§4.4).
 
+Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box, the bounding
+box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
+from the pose detector, E_kp (their 2D positions) and E_depth (their front/back order about
+the hips, tasks/body/keypoints.py).
+
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
 translation counts `trans_weight` rad per metre); E_i in metres of penetration summed over
