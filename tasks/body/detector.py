@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import warnings
 from collections.abc import Iterator
 
@@ -49,9 +50,11 @@ class DetectorConfig(TaskParams):
 
 
 class PoseDetector:
-    """MediaPipe's pose solution in static-image mode."""
+    """MediaPipe's pose solution in static-image mode (one frame at a time: a worker running
+    several tasks in threads shares it behind a lock)."""
 
     def __init__(self, config: DetectorConfig) -> None:
+        self._lock = threading.Lock()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*GetPrototype", category=UserWarning)  # protobuf, inside mediapipe
             try:
@@ -66,7 +69,7 @@ class PoseDetector:
 
     def detect(self, rgb: np.ndarray, frame: int) -> Keypoints:
         h, w = rgb.shape[:2]
-        with warnings.catch_warnings():
+        with self._lock, warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*GetPrototype", category=UserWarning)
             res = self._pose.process(np.ascontiguousarray(rgb))
         if res.pose_landmarks is None or res.pose_world_landmarks is None:
