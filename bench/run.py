@@ -428,17 +428,10 @@ def bench_fit(frames: int = 20) -> dict[str, float]:
     return out
 
 
-def bench_keypoints(frames: int = 3) -> dict[str, float]:
-    """The keypoint detector on one core, on yoga frames rendered at 1080p: keypoints.first_use_s
-    (MediaPipe's start: TFLite and its delegate) and keypoints.frame_s per frame; also
-    keypoints.px_median, the detected landmarks' median distance to the true joints [px]."""
-    import os
-
-    from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
-    from tasks.body.joints import INDEX
-    from tasks.body.keypoints import JOINT_LANDMARKS, joint_uv
+def _yoga_renders(picked: list[int]):
+    """yoga's camera, rest body and the `picked` frames posed and rendered at 1080p from the
+    true body: (Camera, RestBody, {frame: (BodyFrame, SynthFrame)})."""
     from tasks.body.model import BodyModel
-    from tasks.body.silhouette import fit_view
     from tasks.camera import Camera
     from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, dress_rest, pose_frame, render_frame, rest_body
     from tasks.synth.recipes import plan_sequence, yoga
@@ -452,9 +445,25 @@ def bench_keypoints(frames: int = 3) -> dict[str, float]:
     clothing = dress_rest(rest, ClothingParams())
     room = build_room(RoomParams())
     shots = {}
-    for f in [40 + 90 * k for k in range(frames)]:
+    for f in picked:
         b = pose_frame(plan, body, PoseFrameParams(frame=f, shape=p.shape))
-        shots[f] = (render_frame(b, rest, clothing, room, plan, RenderFrameParams(frame=f, width=p.width, height=p.height)).rgb, b.joints)
+        shots[f] = (b, render_frame(b, rest, clothing, room, plan, RenderFrameParams(frame=f, width=p.width, height=p.height)))
+    return cam, rest, shots
+
+
+def bench_keypoints(frames: int = 3) -> dict[str, float]:
+    """The keypoint detector on one core, on yoga frames rendered at 1080p: keypoints.first_use_s
+    (MediaPipe's start: TFLite and its delegate) and keypoints.frame_s per frame; also
+    keypoints.px_median, the detected landmarks' median distance to the true joints [px]."""
+    import os
+
+    from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
+    from tasks.body.joints import INDEX
+    from tasks.body.keypoints import JOINT_LANDMARKS, joint_uv
+    from tasks.body.silhouette import fit_view
+
+    cam, _, renders = _yoga_renders([40 + 90 * k for k in range(frames)])
+    shots = {f: (shot.rgb, b.joints) for f, (b, shot) in renders.items()}
     affinity = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(affinity)})
     try:
@@ -508,30 +517,15 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     import os
 
     from schemas.sequence import LightSpec
-    from tasks.body.model import BodyModel
-    from tasks.camera import Camera
     from tasks.light.albedo import AlbedoParams, estimate_albedo
     from tasks.light.illum import LightParams, estimate_lights
     from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
-    from tasks.synth.frame import PoseFrameParams, RenderFrameParams, ShapeParams, dress_rest, pose_frame, render_frame, rest_body
-    from tasks.synth.recipes import plan_sequence, yoga
-    from tasks.synth.scene import ClothingParams, RoomParams, build_room
 
     import cv2
 
-    body = BodyModel()
-    p = yoga()
-    plan = plan_sequence(p)
-    cam = Camera(K=plan.K, R=plan.R, t=plan.t, width=p.width, height=p.height)
-    rest = rest_body(body, ShapeParams(shape=p.shape))
-    clothing = dress_rest(rest, ClothingParams())
-    room = build_room(RoomParams())
     picked = [40 + 60 * k for k in range(frames)]
-    shots = {}
-    for f in picked:
-        b = pose_frame(plan, body, PoseFrameParams(frame=f, shape=p.shape))
-        shot = render_frame(b, rest, clothing, room, plan, RenderFrameParams(frame=f, width=p.width, height=p.height))
-        shots[f] = (shot, PosedSurface(b.vertices, b.normals))
+    cam, rest, renders = _yoga_renders(picked)
+    shots = {f: (shot, PosedSurface(b.vertices, b.normals)) for f, (b, shot) in renders.items()}
     affinity = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(affinity)})
     cv2.setNumThreads(1)
