@@ -19,7 +19,9 @@ from tasks.body.joints import joint_index
 from tasks.body.model import Pose, Shape
 from tasks.synth.frame import BodyFrame
 from tasks.synth.poses import POSES, interpolate, preset
+from tasks.synth.frame import PoseFrameParams, pose_frame
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence, walk
+from tasks.synth.stance import PlantParams, plant_feet
 from tasks.synth.scene import REGIONS, ClothingParams, assign_regions, dress
 
 pytestmark = pytest.mark.body
@@ -79,6 +81,64 @@ def test_walk_plan_moves_along_the_path_facing_forward():
     assert np.dot(front[:2], step / np.linalg.norm(step)) > 0.8
     # the camera pans to follow: its forward axis turns with the actor
     assert np.degrees(np.arccos(np.clip(plan.R[0][2] @ plan.R[-1][2], -1, 1))) > 5
+
+
+def _feet(body, plan, shape):
+    """Per frame: each foot's vertex centroid in the floor plane (N, 2, 2) [m] and its lowest point's height (N, 2) [m]."""
+    sel = [body.body_part == joint_index("foot.L"), body.body_part == joint_index("foot.R")]
+    c, h = [], []
+    for i in range(len(plan.times)):
+        b = pose_frame(plan, body, PoseFrameParams(frame=i, shape=shape))
+        c.append([b.vertices[m, :2].mean(axis=0) for m in sel])
+        h.append([b.vertices[m, 2].min() for m in sel])
+    return np.asarray(c), np.asarray(h)
+
+
+def test_warrior2_stands_on_both_feet(body):
+    """Both soles flat on the floor (heel and toe, inner and outer edge) and inside the joint limits."""
+    from tasks.body.joints import within_limits
+
+    r = preset("warrior2")
+    assert within_limits(r).all()
+    v = body.forward(Shape(), [Pose(np.zeros(3, np.float32), r)]).vertices[0]
+    v = v - [0, 0, v[:, 2].min()]
+    for side in ("L", "R"):
+        f = v[body.body_part == joint_index(f"foot.{side}")]
+        c = f[:, :2] - f[:, :2].mean(axis=0)
+        axes = np.linalg.svd(c, full_matrices=False)[2]
+        for a in axes:  # along the foot and across it: the lowest point of each end is on the floor
+            s = c @ a
+            assert f[s < np.quantile(s, 0.3), 2].min() < 0.01 and f[s > np.quantile(s, 0.7), 2].min() < 0.01, side
+    left, right = (v[body.body_part == joint_index(f"foot.{s}"), :2].mean(axis=0) for s in "LR")
+    assert np.linalg.norm(left - right) > 0.9  # a wide stance, not feet together
+
+
+def test_planted_feet_do_not_slide(body):
+    """A turn in place, a step out into warrior 2 and a weight shift into the tree: without
+    planting the standing feet slide over the floor, planted the pivot foot stays put."""
+    p = SynthParams(frames=90, fps=25.0, width=64, height=48, plant_feet=True, motion=[
+        {"t": 0.0, "preset": "mountain", "yaw_deg": -30}, {"t": 0.9, "preset": "mountain", "yaw_deg": 30},
+        {"t": 2.0, "preset": "warrior2", "yaw_deg": 40}, {"t": 3.56, "preset": "tree", "yaw_deg": 0}])
+    raw = plan_sequence(p)
+    planted = plant_feet(raw, body, PlantParams(synth=p))
+    assert np.array_equal(planted.rotvecs, raw.rotvecs) and not np.allclose(planted.root_xy, raw.root_xy)
+
+    def pivot_slide(plan):
+        c, h = _feet(body, plan, p.shape)
+        stand = (h[1:] < 0.02) & (h[:-1] < 0.02)
+        d = np.linalg.norm(np.diff(c, axis=0), axis=2)
+        d = np.where(stand, d, np.inf).min(axis=1)  # the standing foot that moves least, per frame
+        assert np.isfinite(d).all()  # a foot stands in every frame
+        return d
+
+    before, after = pivot_slide(raw), pivot_slide(planted)
+    assert before.sum() > 0.3 and before.max() > 0.01  # ~50 cm of sliding, up to 2.5 cm a frame
+    assert after.sum() < 0.1 * before.sum() and after.max() < 0.005
+    c, h = _feet(body, planted, p.shape)
+    assert h[-1].max() > 0.4 and h[50].max() < 0.01  # the tree lifts a foot; warrior 2 (t = 2 s) has both down
+    # a following camera follows the corrected path, and a walk sets its own
+    with pytest.raises(ValueError, match="plant_feet"):
+        walk(plant_feet=True)
 
 
 def test_clothing_regions(body):

@@ -38,6 +38,7 @@ from tasks.markers.suit import SuitParams, make_suit, render_suit_frame
 from tasks.synth.mocap import MocapParams, motion_from_bvh, plan_from_motion
 from tasks.synth.preview import AnnotateParams, annotate
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence
+from tasks.synth.stance import PlantParams, plant_feet
 from tasks.synth.scene import ClothingParams, RoomParams, build_room
 
 STAGE = "synth"
@@ -81,6 +82,9 @@ def build(ctx: Context, src: SyntheticSource) -> dict[str, Any]:
         plan = ctx.add(Node("synth/plan", plan_from_motion, STAGE, inputs={"motion": Out(motion.id)}, params=render_p))
     else:
         plan = ctx.add(Node("synth/plan", plan_sequence, STAGE, params=render_p))
+        if p.plant_feet:  # the root path that keeps a standing foot in place needs the body
+            plan = ctx.add(Node("synth/stance", plant_feet, STAGE, inputs={"plan": Out(plan.id)},
+                                params=PlantParams(synth=render_p), resources={"body": BODY}))
     clothing = ctx.add(Node(
         "synth/clothing", dress_rest, STAGE, inputs={"rest": Out(rest.id)},
         params=ClothingParams(loose_shirt=p.loose_shirt, seed=p.seed),

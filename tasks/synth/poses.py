@@ -34,10 +34,13 @@ POSES: dict[str, dict[str, tuple[float, float, float]]] = {
         spine05=(0.12, 0, 0), spine04=(0.12, 0, 0), spine03=(0.12, 0, 0), spine02=(0.12, 0, 0), spine01=(0.1, 0, 0),
         neck01=(0.25, 0, 0), upperarm01_L=(-1.35, 0.45, 0), upperarm01_R=(-1.35, -0.45, 0),
     ),
+    # both soles flat on the floor (solved with the body: the bent front shin near vertical, the
+    # straight back leg abducted until its foot is as low as the front one, each foot turned
+    # flat from its leg's rotation), a stance of ~1.2 m, inside the joint limits
     "warrior2": _pose(
         root=(0, 0, 0.25),
-        upperleg01_L=(-0.25, -0.75, 0.6), lowerleg01_L=(1.05, 0, 0), foot_L=(-0.2, 0.3, 0.0),
-        upperleg01_R=(0, 0.45, 0.0), foot_R=(0, -0.25, 0),
+        upperleg01_L=(-0.735, -0.403, 1.0), lowerleg01_L=(0.736, 0, 0), foot_L=(0.068, -0.009, -0.351),
+        upperleg01_R=(0.317, 0.438, 0), foot_R=(-0.317, -0.438, 0),
         upperarm01_L=(0, -0.8, 0), upperarm01_R=(0, 0.8, 0), spine01=(0, 0, -0.1), neck01=(0, 0, 0.55),
     ),
     "tree": _pose(

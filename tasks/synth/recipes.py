@@ -105,6 +105,11 @@ class SynthParams(TaskParams):
     truth_keyframes: int = Field(
         default=20, ge=0, description="ground-truth masks handed to the segmentation as user keyframes, evenly spread (thesis: ~20)"
     )
+    plant_feet: bool = Field(
+        default=False,
+        description="move the root so that a foot on the floor stays where it stands while the body turns and "
+                    "changes pose (keyframed `motion` only); otherwise the body turns about its pelvis and a standing foot slides",
+    )
     bvh: str | None = Field(default=None, description="a BVH capture driving the body instead of `motion` (path relative to the spec)")
     bvh_start: int = Field(default=0, ge=0, description="first BVH frame used")
     seed: int = 0
@@ -116,11 +121,15 @@ class SynthParams(TaskParams):
             raise ValueError(f"motion keys need increasing times, got {times}")
         for k in self.motion:
             preset(k.preset)  # raises with the library's names
+        if self.plant_feet and (self.walk_path or self.random_motion is not None or self.bvh):
+            raise ValueError("plant_feet works on keyframed `motion` standing in place; walk_path, random_motion and bvh "
+                             "set the root path themselves")
         return self
 
 
 def yoga(**overrides: object) -> SynthParams:
-    return SynthParams.model_validate(overrides)
+    """The defaults, with the feet planted: a yoga routine turns about the standing foot."""
+    return SynthParams.model_validate({"plant_feet": True, **overrides})
 
 
 def dynamic_light(**overrides: object) -> SynthParams:
@@ -259,16 +268,15 @@ def _walk(times: np.ndarray, path: np.ndarray, duration: float) -> tuple[np.ndar
     return xy, yaw
 
 
-@task(version=1)
-def plan_sequence(params: SynthParams) -> SequencePlan:
-    """Expand a recipe into per-frame poses, cameras and lights."""
-    n = params.frames
-    times = np.arange(n, dtype=np.float64) / params.fps
-    keys, key_t, key_yaw = motion_keys(params, float(times[-1]) if n else 0.0)
+def motion_at(params: SynthParams, times: np.ndarray, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """The recipe's body motion at `times` (N,) [s] of a sequence lasting `duration` [s]:
+    rotvecs (N, J, 3) float32 [rad] with the global turn in the root's, root_xy (N, 2) float64 [m]."""
+    n = len(times)
+    keys, key_t, key_yaw = motion_keys(params, duration)
     rot = interpolate(times, keys)
     yaw = np.radians(np.interp(times, key_t, key_yaw))
     if params.walk_path:
-        xy, path_yaw = _walk(times, np.asarray(params.walk_path, float), times[-1] if n > 1 else 1.0)
+        xy, path_yaw = _walk(times, np.asarray(params.walk_path, float), duration if n > 1 else 1.0)
         yaw = yaw + path_yaw
     else:
         xy = np.zeros((n, 2))
@@ -276,9 +284,18 @@ def plan_sequence(params: SynthParams) -> SequencePlan:
     root = Rotation.from_rotvec(rot[:, joint_index("root")])
     turn = Rotation.from_rotvec(np.stack([np.zeros(n), np.zeros(n), yaw], axis=1))
     rot[:, joint_index("root")] = (turn * root).as_rotvec().astype(np.float32)
+    return rot.astype(np.float32), xy
 
+
+@task(version=1)
+def plan_sequence(params: SynthParams) -> SequencePlan:
+    """Expand a recipe into per-frame poses, cameras and lights (the root path before any
+    `plant_feet` correction, which needs the body: tasks/synth/stance.py)."""
+    n = params.frames
+    times = np.arange(n, dtype=np.float64) / params.fps
+    rot, xy = motion_at(params, times, float(times[-1]) if n else 0.0)
     K, R, t, lp, lr = cameras_and_lights(params, xy, times)
-    return SequencePlan(rotvecs=rot.astype(np.float32), root_xy=xy.astype(np.float32), K=K, R=R, t=t,
+    return SequencePlan(rotvecs=rot, root_xy=xy.astype(np.float32), K=K, R=R, t=t,
                         light_pos=lp, light_rgb=lr, times=times)
 
 
@@ -316,4 +333,4 @@ def cameras_and_lights(params: SynthParams, xy: np.ndarray, times: np.ndarray):
     return np.repeat(K[None], n, axis=0), np.stack(Rs), np.stack(ts), lp, lr
 
 
-__all__ = ["J", "RECIPES", "SequencePlan", "SynthParams", "plan_sequence"]
+__all__ = ["J", "RECIPES", "SequencePlan", "SynthParams", "cameras_and_lights", "motion_at", "plan_sequence"]
