@@ -155,3 +155,48 @@ def test_keypoints_tell_the_initial_pose_its_front_from_its_back(body, rig):
 
     assert turn_error(None) > 90  # the silhouette alone takes the front for the back
     assert turn_error(kp) < 15
+
+
+def test_turn_term_follows_the_detected_shoulder_and_hip_lines(rig):
+    """E_turn is zero at the detected turn, c (1 - cos Δθ) per line away from it, bounded where
+    the detector swaps left and right, and ignores lines it cannot trust."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    params = EnergyParams(fit_height=360)
+    r = np.zeros((J, 3))
+    r[0] = (0, 0, 0.5)  # turned 29 degrees about the vertical
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r, depth_scale=1.0)
+    target = Target(_truth_mask(rig, cam, 0, np.zeros(3), r), cam, 0, 360, kp, params)
+    kt = target.keypoints
+    en = PoseEnergy(rig, poser, space, target, params, None)
+    no_turn = PoseEnergy(rig, poser, space, target, params.model_copy(update={"turn_weight": 0.0}), None)
+
+    def turned(deg: float) -> tuple[np.ndarray, float]:
+        q = r.copy()
+        q[0] = (Rotation.from_rotvec([0, 0, np.radians(deg)]) * Rotation.from_rotvec(r[0])).as_rotvec()
+        x = space.from_pose(np.zeros(3), q)
+        _, _, _, posed = en.pose(x)
+        return x, kt.turn(posed.joints @ target.view.R.T + target.view.t)
+
+    assert len(kt.turn_lines) == 2 and turned(0.0)[1] < 1e-6
+    values = [turned(d)[1] for d in (10, 20, 45, 90)]
+    assert np.all(np.diff(values) > 0)
+    assert values[1] == pytest.approx(2 * 0.99 * (1 - np.cos(np.radians(20))), rel=0.05)
+    assert turned(180.0)[1] == pytest.approx(2 * 0.99 * 2, rel=0.02)  # left and right swapped: bounded
+    x, e = turned(20.0)
+    assert en(x) - no_turn(x) == pytest.approx(params.turn_weight * e, rel=1e-6)
+    # hips seen too dimly, shoulders one above the other from above: neither counts
+    vis = kp.visibility.copy()
+    vis[[LANDMARKS.index("left_hip"), LANDMARKS.index("right_hip")]] = 0.3
+    world = kp.world.copy()
+    world[LANDMARKS.index("right_shoulder"), [0, 2]] = world[LANDMARKS.index("left_shoulder"), [0, 2]]
+    dim = Target(target.mask, cam, 0, 360, dataclasses.replace(kp, visibility=vis, world=world), params).keypoints
+    assert dim.turn_lines == []

@@ -322,7 +322,8 @@ def test_frames_without_the_body_borrow_lights_and_are_flagged(tmp_path):
     from tests.test_synth import tiny
 
     # the actor walks out of the picture: frames 2-4 show no body
-    base = tiny(tmp_path, width=160, height=96, frames=5, walk_path=[(0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (9.0, 0.0)])
+    base = tiny(tmp_path, width=160, height=96, frames=5, walk_path=[(0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (9.0, 0.0)],
+                plant_feet=False)  # the path moves the root, not the feet
     seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", refine=0)}))
     st = Store(tmp_path / "st")
     with Runner(st, scheduler="sync") as r:

@@ -11,8 +11,9 @@
 
 Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box, the bounding
 box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
-from the pose detector, E_kp (their 2D positions) and E_depth (their front/back order about
-the hips, tasks/body/keypoints.py).
+from the pose detector, E_kp (their 2D positions), E_depth (their front/back order about
+the hips) and E_turn (their 3D shoulder and hip lines seen from above: the body's turn about
+the vertical), tasks/body/keypoints.py.
 
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
@@ -135,6 +136,10 @@ class EnergyParams(TaskParams):
     depth_share: float = Field(default=0.5, ge=0, le=2, description=(
         "E_depth asks the fitted joint to lie at least this share of the detector's depth on the same side "
         "(its depths run about half the true ones)"))
+    turn_weight: float = Field(default=8000.0, ge=0, description=(
+        "beyond the thesis: weight of E_turn, the detector's 3D shoulder and hip lines seen from above "
+        "[px per unit of 1 - cos; 20 degrees off cost ~480 px]; 0: off"))
+    turn_min: float = Field(default=0.1, ge=0, description="E_turn uses a line only where the detector's spans this much [m] seen from above")
 
 
 class PoseFitParams(TaskParams):
@@ -204,7 +209,8 @@ class Target:
                 raise InputError(f"keypoints of frame {frame}: found on a {keypoints.width}x{keypoints.height} image, "
                                  f"the camera is {camera.width}x{camera.height}")
             p = energy or EnergyParams()
-            kt = KeypointTerms(keypoints, self.view.scale, p.keypoint_sigma, p.keypoint_min_visibility, p.depth_min, p.depth_share)
+            kt = KeypointTerms(keypoints, self.view.scale, p.keypoint_sigma, p.keypoint_min_visibility, p.depth_min, p.depth_share,
+                               p.turn_min)
             self.keypoints = kt if kt.active else None
 
     def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -280,9 +286,11 @@ class PoseEnergy:
         if self.p.reach_weight > 0:
             e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind)
         kt = self.target.keypoints
-        if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0):
+        if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0):
             uv, z = self.target.view.project(posed.joints)
             e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
+            if self.p.turn_weight > 0:
+                e += self.p.turn_weight * kt.turn(posed.joints @ self.target.view.R.T + self.target.view.t)
         if self.p.extent_weight > 0:
             x0, y0, w, h = cv2.boundingRect(sil)
             bx, by, bw, bh = self.target.box

@@ -17,6 +17,13 @@ Two terms use them:
   wrist, knee, ankle or shoulder whose landmark lies more than `depth_min` [m] in front of
   or behind the hips' centre, the fitted joint must lie at least `depth_share` of that on
   the same side: Σ_j max(0, share |m_j| - sign(m_j) (z_j - z_hips)) [m].
+- E_turn (the body's turn about the vertical): the detector's 3D shoulder line and hip line,
+  seen from above (their direction in the camera's x-z plane), follow the true ones within
+  ~5° on our synthetic yoga, where the silhouette and the 2D keypoints let the fit lag a
+  turn by 20-40°. For each line whose landmarks are both seen and which spans at least
+  `turn_min` [m] in that plane: c (1 - cos Δθ), Δθ the angle between the fitted line
+  (left joint to right joint) and the detected one, c the lower of its two visibilities;
+  smooth near the detection and bounded (at most 2) where the detector swaps left and right.
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 
@@ -55,6 +62,11 @@ _KP_MARKS = np.asarray([_LM[m] for _, m in JOINT_LANDMARKS])
 _DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.startswith("upperleg01")])
 _HIP_JOINTS = np.asarray([INDEX["upperleg01.L"], INDEX["upperleg01.R"]])
 _HIP_MARKS = np.asarray([_LM["left_hip"], _LM["right_hip"]])
+#: the lines whose turn E_turn compares: (left joint, right joint), (left landmark, right landmark)
+_TURN_LINES = (
+    ((INDEX["upperarm01.L"], INDEX["upperarm01.R"]), (_LM["left_shoulder"], _LM["right_shoulder"])),
+    ((INDEX["upperleg01.L"], INDEX["upperleg01.R"]), (_LM["left_hip"], _LM["right_hip"])),
+)
 
 @dataclass(frozen=True)
 class Keypoints:
@@ -86,7 +98,7 @@ class KeypointTerms:
     min_visibility, depth_min [m], depth_share as in EnergyParams."""
 
     def __init__(self, keypoints: Keypoints, scale: float, sigma: float, min_visibility: float,
-                 depth_min: float, depth_share: float) -> None:
+                 depth_min: float, depth_share: float, turn_min: float = 0.1) -> None:
         vis = np.asarray(keypoints.visibility, np.float64)
         c = vis[_KP_MARKS] if keypoints.found else np.zeros(len(_KP_MARKS))
         self.conf = np.where(c >= min_visibility, c, 0.0)
@@ -99,6 +111,13 @@ class KeypointTerms:
         self.depth_idx = _DEPTH[use]
         self.depth_need = depth_share * np.abs(m[use])
         self.depth_sign = np.sign(m[use])
+        turn = []
+        for joints, (a, b) in _TURN_LINES:
+            d = world[b, [0, 2]] - world[a, [0, 2]]
+            c = min(vis[a], vis[b])
+            if keypoints.found and c >= min_visibility and np.hypot(*d) >= turn_min:
+                turn.append((joints, d / np.hypot(*d), float(c)))
+        self.turn_lines = turn
         self.active = bool(self.conf.any())
 
     def reprojection(self, joints_uv: np.ndarray) -> float:
@@ -112,6 +131,18 @@ class KeypointTerms:
             return 0.0
         rel = joints_depth[_KP_JOINTS[self.depth_idx]] - joints_depth[_HIP_JOINTS].mean()
         return float(np.maximum(0.0, self.depth_need - self.depth_sign * rel).sum())
+
+
+    def turn(self, joints_cam: np.ndarray) -> float:
+        """E_turn [unitless, at most 2 per line]: joints_cam (J, 3) all major joints in camera
+        coordinates [m] (x right, y down, z forward)."""
+        e = 0.0
+        for (a, b), want, c in self.turn_lines:
+            d = joints_cam[b, [0, 2]] - joints_cam[a, [0, 2]]
+            n = np.hypot(*d)
+            cos = float(d @ want / n) if n > 1e-9 else 0.0
+            e += c * (1.0 - cos)
+        return e
 
 
 def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:

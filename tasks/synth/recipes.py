@@ -128,10 +128,8 @@ class SynthParams(TaskParams):
 
 
 def yoga(**overrides: object) -> SynthParams:
-    """The defaults, with the feet planted (a yoga routine turns about the standing foot),
-    unless the overrides give the root a path of their own."""
-    own_path = any(overrides.get(k) for k in ("walk_path", "random_motion", "bvh"))
-    return SynthParams.model_validate({"plant_feet": not own_path, **overrides})
+    """The defaults, with the feet planted: a yoga routine turns about the standing foot."""
+    return SynthParams.model_validate({"plant_feet": True, **overrides})
 
 
 def dynamic_light(**overrides: object) -> SynthParams:
