@@ -19,7 +19,8 @@ def main() -> None:
     images.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([str(Path(sys.executable).with_name("reclothe")), "augment", "yoga-small",
-                        "--sequences", str(root / "sequences"), "--store", f"{tmp}/store", "--out", f"{tmp}/out", "-q"],
+                        "--sequences", str(root / "sequences"), "--store", f"{tmp}/store", "--out", f"{tmp}/out", "-q",
+                        "--stage", "synth"],  # the frames and their truth: nothing later is pictured
                        check=True)
         for src, dst in (("ingest/contact_sheet.png", "yoga_small_frames.png"), ("synth/truth_sheet.png", "yoga_small_truth.png")):
             im = cv2.imread(f"{tmp}/out/yoga-small/{src}")
