@@ -5,7 +5,7 @@ behind it, nor which way the body turns about the vertical. MediaPipe's BlazePos
 landmarker whose model ships inside the `mediapipe` 0.10.14 wheel; nothing is downloaded)
 finds 33 landmarks per frame: image positions with a visibility, and hip-centred 3D positions
 in metres in the camera's axes ("world landmarks": x right, y down, z away from the camera).
-Two terms use them:
+Three terms use them:
 
 - E_kp (2D): Σ_j c_j σ² d_j² / (d_j² + σ²) over the shoulders, elbows, wrists, hips, knees
   and ankles, d_j the distance [px at the fitting resolution] between the fitted joint's
@@ -131,7 +131,6 @@ class KeypointTerms:
             return 0.0
         rel = joints_depth[_KP_JOINTS[self.depth_idx]] - joints_depth[_HIP_JOINTS].mean()
         return float(np.maximum(0.0, self.depth_need - self.depth_sign * rel).sum())
-
 
     def turn(self, joints_cam: np.ndarray) -> float:
         """E_turn [unitless, at most 2 per line]: joints_cam (J, 3) all major joints in camera
