@@ -17,9 +17,8 @@ from schemas.sequence import SequenceSpec, SyntheticSource
 from store import Store
 from tasks.body.joints import joint_index
 from tasks.body.model import Pose, Shape
-from tasks.synth.frame import BodyFrame
+from tasks.synth.frame import BodyFrame, PoseFrameParams, pose_frame
 from tasks.synth.poses import POSES, interpolate, preset
-from tasks.synth.frame import PoseFrameParams, pose_frame
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence, walk
 from tasks.synth.stance import PlantParams, plant_feet
 from tasks.synth.scene import REGIONS, ClothingParams, assign_regions, dress

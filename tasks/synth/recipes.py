@@ -69,7 +69,7 @@ class CameraSpec(_M):
 
 
 class SynthParams(TaskParams):
-    """A synthetic sequence's full recipe (defaults: `yoga`)."""
+    """A synthetic sequence's full recipe (defaults: `yoga`, which also sets `plant_feet`)."""
 
     frames: int = Field(default=299, ge=1)
     width: int = Field(default=1920, ge=16)
