@@ -211,6 +211,52 @@ def test_reach_prior_breaks_the_forward_backward_mirror(rig):
     assert back(x["backward"]) < back(x["forward"])
 
 
+def test_contact_holds_the_standing_foot(rig):
+    """E_contact: from a standing pose, sliding the whole body costs its weight times the
+    slide; lifting one foot (a knee bent) while the other stays costs nothing, since the
+    cheapest standing foot is the pivot; a foot that rises pays its rise; the cost is capped."""
+    from tasks.body.fit import EnergyParams, FootAnchors, PoseEnergy, PoseFit, Target, contact_slide, foot_state
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    a = FootAnchors(standing=np.array([True, True]), centre=np.array([[0.1, 0.0], [-0.1, 0.0]]))
+    assert contact_slide(np.zeros(2), a.centre + [[0.05, 0.0], [0.0, 0.02]], a, 0.02, 0.08) == pytest.approx(0.02)
+    # the right foot slid less but rose 6 cm above contact: the left is the pivot
+    assert contact_slide(np.array([0.0, 0.08]), a.centre + [[0.05, 0.0], [0.01, 0.0]], a, 0.02, 0.08) == pytest.approx(0.05)
+    assert contact_slide(np.array([0.03, 0.0]), a.centre + [[0.0, 0.0], [0.06, 0.0]], a, 0.02, 0.08) == pytest.approx(0.01)
+    assert contact_slide(np.zeros(2), a.centre + 1.0, a, 0.02, 0.08) == pytest.approx(0.08)
+    only_left = FootAnchors(np.array([True, False]), a.centre)
+    assert contact_slide(np.zeros(2), a.centre + [[0.03, 0.0], [0.0, 0.0]], only_left, 0.02, 0.08) == pytest.approx(0.03)
+    assert contact_slide(np.zeros(2), a.centre + 1.0, FootAnchors(np.array([False, False]), a.centre), 0.02, 0.08) == 0.0
+
+    cam = _camera(480, 360)
+    poser = Poser(rig)
+    space = make_space(rig.heads, floor=True)
+    r0 = np.zeros((J, 3))
+    target = Target(_truth_mask(rig, cam, 0, np.zeros(3), r0), cam, 0, 360)
+    on = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360), None)
+    off = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360, contact_weight=0), None)
+    _, t0, _, _ = on.pose(space.from_pose(np.zeros(3), r0))
+    prev = PoseFit(root_translation=t0.astype(np.float32), rotvecs=r0.astype(np.float32), frame=0, energy=0.0, e_s=0.0,
+                   e_t=0.0, e_i=0.0, iou=1.0, evaluations=0, seconds=0.0)
+    anchors = on.anchor(prev)
+    assert anchors.standing.all()
+    x0 = space.from_pose(np.zeros(3), r0)
+    assert on(x0) == pytest.approx(off(x0), abs=1e-6)
+    slid = x0.copy()
+    slid[1] += 0.05  # 5 cm away from the camera
+    assert on(slid) - off(slid) == pytest.approx(3000.0 * 0.05, rel=1e-3)
+    slid[1] += 0.5  # beyond the cap
+    assert on(slid) - off(slid) == pytest.approx(3000.0 * 0.08, rel=1e-3)
+    r = r0.copy()
+    r[INDEX["upperleg01.L"]] = (-0.6, 0, 0)
+    r[INDEX["lowerleg01.L"]] = (1.2, 0, 0)
+    lifted = space.from_pose(np.zeros(3), r)
+    height, centre = foot_state(on.pose(lifted)[3].proxy, on.feet)
+    assert height[0] > 0.08 and height[1] < 0.01
+    assert on(lifted) - off(lifted) < 3000.0 * 0.005
+
+
 def test_hip_hinge_tilts_the_pelvis_over_planted_legs(rig):
     """Seen from the side, a body folded 20 degrees at the hips: from upright, the hinge step
     finds the pelvis' tilt with the thighs' world orientation unchanged, where the root's

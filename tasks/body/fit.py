@@ -13,7 +13,9 @@ Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box,
 box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
 from the pose detector, E_kp (their 2D positions), E_depth (their front/back order about
 the hips) and E_turn (their 3D shoulder and hip lines seen from above: the body's turn about
-the vertical), tasks/body/keypoints.py.
+the vertical), tasks/body/keypoints.py; and, where the actor stands on a known floor,
+E_contact: of the feet that stood in the previous frame, one - the pivot - stays where it
+stood (the cheapest counts, so the other may swivel, drag or lift).
 
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
@@ -140,6 +142,20 @@ class EnergyParams(TaskParams):
         "beyond the thesis: weight of E_turn, the detector's 3D shoulder and hip lines seen from above "
         "[px per unit of 1 - cos; 20 degrees off cost ~480 px]; 0: off"))
     turn_min: float = Field(default=0.1, ge=0, description="E_turn uses a line only where the detector's spans this much [m] seen from above")
+    contact_weight: float = Field(default=3000.0, ge=0, description=(
+        "beyond the thesis: weight of E_contact, a foot that stood on the floor in the previous frame sliding over it "
+        "[px per m]; only with `floor`; 0: off"))
+    contact_m: float = Field(default=0.02, gt=0, description=(
+        "E_contact: a foot whose lowest point is within this height [m] of the floor stands (as the synthetic routines' feet)"))
+    balance_weight: float = Field(default=0.0, ge=0, description=(
+        "beyond the thesis: weight of E_balance, the body's centre of mass too near or beyond the edge of the "
+        "polygon its floor contacts span [px per m]; only with `floor`; 0: off"))
+    balance_margin: float = Field(default=0.05, description=(
+        "E_balance starts where the centre of mass, seen from above, comes this close [m] to the support polygon's "
+        "edge (a standing actor's stays ~10 cm inside)"))
+    contact_cap: float = Field(default=0.08, gt=0, description=(
+        "E_contact counts a pivot's slip up to this [m]: a wrong anchor, or the support changing feet between two "
+        "frames, costs at most `contact_weight` times it"))
 
 
 class PoseFitParams(TaskParams):
@@ -241,20 +257,94 @@ def reach_excess(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.nd
     return total
 
 
+_FEET = (INDEX["foot.L"], INDEX["foot.R"])
+
+
+def foot_state(proxy: np.ndarray, feet: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each foot's height and place: proxy (P, 3) posed proxy vertices [m]; feet, per foot
+    (left, right), the boolean mask (P,) of its proxy vertices. Returns height (2,) [m] of the
+    foot's lowest vertex above the floor (z = 0) and centre (2, 2) [m], the centroid of its
+    vertices in the floor plane - the point the synthetic routines keep still (tasks/synth/stance.py)."""
+    height = np.array([proxy[m, 2].min() for m in feet])
+    centre = np.stack([proxy[m, :2].mean(axis=0) for m in feet])
+    return height, centre
+
+
+@dataclass(frozen=True)
+class FootAnchors:
+    """The previous frame's feet for E_contact: standing (2,) bool (left, right), within
+    `contact_m` of the floor; centre (2, 2) [m] their centroids in the floor plane."""
+
+    standing: np.ndarray
+    centre: np.ndarray
+
+
+def contact_slide(height: np.ndarray, centre: np.ndarray, anchors: FootAnchors, contact_m: float, cap: float) -> float:
+    """E_contact before its weight [m]: the pivot's slip. Each foot that stood at the anchors
+    pays how far its centre slid plus how far it rose above `contact_m`; the cheapest such foot
+    is the pivot (an actor turning or stepping keeps at least one foot where it stands, while
+    the other may swivel, drag or lift), and its cost counts, at most `cap` (a wrong anchor,
+    or the support changing feet between two frames, costs no more). height (2,) [m] and
+    centre (2, 2) [m] from `foot_state`; 0 where no foot stood."""
+    if not anchors.standing.any():
+        return 0.0
+    cost = np.linalg.norm(centre - anchors.centre, axis=1) + np.maximum(height - contact_m, 0.0)
+    return float(min(cost[anchors.standing].min(), cap))
+
+
+def balance_excess(proxy: np.ndarray, contact_m: float, margin: float) -> float:
+    """E_balance before its weight [m]: how far the centre of mass, seen from above, lies
+    beyond `margin` inside the support polygon - the convex hull of the proxy vertices within
+    `contact_m` of the floor (z = 0). proxy (P, 3) [m], the decimated surface, whose vertex
+    mean stands for the centre of mass (its vertices are about evenly spread over the skin).
+    The distance is the largest of the hull's edge-line distances: exact inside, a lower
+    bound outside; a support of one or two points (no area) counts as that point or segment."""
+    com = proxy[:, :2].mean(axis=0)
+    low = proxy[proxy[:, 2] < contact_m, :2]
+    if not len(low):
+        return 0.0
+    hull = cv2.convexHull(low.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    if len(hull) >= 3:
+        edge = np.roll(hull, -1, axis=0) - hull
+        length = np.linalg.norm(edge, axis=1)
+        ok = length > 1e-9
+        # outward normals of a hull cv2 returns in either winding: pick the sign that puts the centroid inside
+        n = np.stack([edge[ok, 1], -edge[ok, 0]], axis=1) / length[ok, None]
+        off = np.einsum("ij,ij->i", n, hull[ok])
+        if (n @ hull.mean(axis=0) - off).max() > 0:
+            n, off = -n, -off
+        return max(float((n @ com - off).max()) + margin, 0.0)
+    a, b = hull[0], hull[-1]
+    ab = b - a
+    t = np.clip((com - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(com - (a + t * ab))) + margin
+
+
 class PoseEnergy:
-    """E_pose(x) for a pose space, rig and target; x_ref is the smoothing term's reference."""
+    """E_pose(x) for a pose space, rig and target; x_ref is the smoothing term's reference;
+    anchors, the previous frame's standing feet (E_contact)."""
 
     def __init__(self, rig: Rig, poser: Poser, space: PoseSpace, target: Target, params: EnergyParams,
                  x_ref: np.ndarray | None, fixed: dict[int, float] | None = None) -> None:
         self.rig, self.poser, self.space, self.target, self.p = rig, poser, space, target, params
         self.x_ref = x_ref
         self.fixed = fixed or {}
+        self.feet = (poser.proxy_part == _FEET[0], poser.proxy_part == _FEET[1])
+        self.anchors: FootAnchors | None = None
         self.evals = 0
         self.lo = JOINT_LIMITS[:, :, 0].astype(np.float64)
         self.hi = JOINT_LIMITS[:, :, 1].astype(np.float64)
         w = np.ones(space.size)
         w[: space.n_trans] = params.trans_weight
         self.t_weight = w
+
+    def anchor(self, fit: PoseFit) -> FootAnchors:
+        """Anchor E_contact at the feet of `fit`, the previous frame's pose (stood on the floor
+        by its lowest point, as this energy stands its poses)."""
+        proxy = self.poser.pose(fit.root_translation.astype(np.float64), fit.rotvecs.astype(np.float64)).proxy
+        height, centre = foot_state(proxy - [0, 0, proxy[:, 2].min()], self.feet)
+        self.anchors = FootAnchors(standing=height < self.p.contact_m, centre=centre)
+        return self.anchors
 
     def pose(self, x: np.ndarray):
         x = np.asarray(x, np.float64)
@@ -291,6 +381,11 @@ class PoseEnergy:
             e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
             if self.p.turn_weight > 0:
                 e += self.p.turn_weight * kt.turn(posed.joints @ self.target.view.R.T + self.target.view.t)
+        if self.space.floor and self.p.balance_weight > 0:
+            e += self.p.balance_weight * balance_excess(posed.proxy, self.p.contact_m, self.p.balance_margin)
+        if self.anchors is not None and self.space.floor and self.p.contact_weight > 0:
+            height, centre = foot_state(posed.proxy, self.feet)
+            e += self.p.contact_weight * contact_slide(height, centre, self.anchors, self.p.contact_m, self.p.contact_cap)
         if self.p.extent_weight > 0:
             x0, y0, w, h = cv2.boundingRect(sil)
             bx, by, bw, bh = self.target.box
@@ -738,6 +833,8 @@ def fit_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, params: 
             else:
                 x_ref[i] = x_prev[i] + (v - x_prev[i]) / (gap + 1)
     en = PoseEnergy(rig, poser, space, target, params.energy, x_ref, fixed)
+    if space.floor and params.energy.contact_weight > 0:
+        en.anchor(prev)
     x0 = x_ref.copy()
     for i, v in fixed.items():
         x0[i] = v
