@@ -257,6 +257,43 @@ def test_contact_holds_the_standing_foot(rig):
     assert on(lifted) - off(lifted) < 3000.0 * 0.005
 
 
+def test_balance_wants_the_centre_of_mass_over_the_feet(rig):
+    """E_balance (opt-in): standing upright the centre of mass lies well inside the feet's
+    polygon (no cost); the whole body tipped forward over its toes, or one knee raised
+    without the hips moving over the other foot, puts it outside (cost, exactly the weight
+    times the excess); a support of one point counts as that point."""
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target, balance_excess
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    poser = Poser(rig)
+
+    def excess(r: np.ndarray, margin: float = 0.05) -> float:
+        p = poser.pose(np.zeros(3), r).proxy
+        p[:, 2] -= p[:, 2].min()
+        return balance_excess(p, 0.02, margin)
+
+    r = np.zeros((J, 3))
+    assert excess(r) == 0.0 and excess(r, margin=-0.05) == 0.0
+    tipped = r.copy()
+    tipped[0] = (0.35, 0, 0)  # 20 degrees forward, stiff
+    assert excess(tipped) > 0.25
+    knee = r.copy()
+    knee[INDEX["upperleg01.L"]] = (-0.6, 0, 0)
+    knee[INDEX["lowerleg01.L"]] = (1.2, 0, 0)
+    assert excess(knee) > 0.1
+    one = np.array([[0.0, 0.0, 0.0], [0.3, 0.4, 1.0], [0.3, 0.4, 1.2]])
+    assert balance_excess(one, 0.02, 0.05) == pytest.approx(np.hypot(0.2, 0.8 / 3) + 0.05)
+    cam = _camera(480, 360)
+    space = make_space(rig.heads, floor=True)
+    target = Target(_truth_mask(rig, cam, 0, np.zeros(3), r), cam, 0, 360)
+    on = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360, balance_weight=3000.0), None)
+    off = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360), None)
+    x = space.from_pose(np.zeros(3), tipped)
+    assert on(x) - off(x) == pytest.approx(3000.0 * excess(tipped), rel=1e-6)
+    assert on(space.from_pose(np.zeros(3), r)) == off(space.from_pose(np.zeros(3), r))
+
+
 def test_hip_hinge_tilts_the_pelvis_over_planted_legs(rig):
     """Seen from the side, a body folded 20 degrees at the hips: from upright, the hinge step
     finds the pelvis' tilt with the thighs' world orientation unchanged, where the root's
