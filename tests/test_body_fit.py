@@ -258,7 +258,7 @@ def test_contact_holds_the_standing_foot(rig):
 
 
 def test_balance_wants_the_centre_of_mass_over_the_feet(rig):
-    """E_balance (opt-in): standing upright the centre of mass lies well inside the feet's
+    """E_balance: standing upright the centre of mass lies well inside the feet's
     polygon (no cost); the whole body tipped forward over its toes, or one knee raised
     without the hips moving over the other foot, puts it outside (cost, exactly the weight
     times the excess); a support of one point counts as that point."""
@@ -287,8 +287,8 @@ def test_balance_wants_the_centre_of_mass_over_the_feet(rig):
     cam = _camera(480, 360)
     space = make_space(rig.heads, floor=True)
     target = Target(_truth_mask(rig, cam, 0, np.zeros(3), r), cam, 0, 360)
-    on = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360, balance_weight=3000.0), None)
-    off = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360), None)
+    on = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360), None)
+    off = PoseEnergy(rig, poser, space, target, EnergyParams(fit_height=360, balance_weight=0.0), None)
     x = space.from_pose(np.zeros(3), tipped)
     assert on(x) - off(x) == pytest.approx(3000.0 * excess(tipped), rel=1e-6)
     assert on(space.from_pose(np.zeros(3), r)) == off(space.from_pose(np.zeros(3), r))

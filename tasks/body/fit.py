@@ -15,7 +15,12 @@ from the pose detector, E_kp (their 2D positions), E_depth (their front/back ord
 the hips) and E_turn (their 3D shoulder and hip lines seen from above: the body's turn about
 the vertical), tasks/body/keypoints.py; and, where the actor stands on a known floor,
 E_contact: of the feet that stood in the previous frame, one - the pivot - stays where it
-stood (the cheapest counts, so the other may swivel, drag or lift).
+stood (the cheapest counts, so the other may swivel, drag or lift); and E_balance: the centre
+of mass, seen from above, stays inside the polygon the floor contacts span (a silhouette
+barely sees the body lean towards or away from the camera; a standing actor cannot lean far
+without falling). The synthetic routines are not balanced everywhere (their fold, their step
+into warrior 2 and their tree hold the centre of mass 15-57 cm off the support); E_balance
+still lowers their errors there.
 
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
@@ -147,7 +152,7 @@ class EnergyParams(TaskParams):
         "[px per m]; only with `floor`; 0: off"))
     contact_m: float = Field(default=0.02, gt=0, description=(
         "E_contact: a foot whose lowest point is within this height [m] of the floor stands (as the synthetic routines' feet)"))
-    balance_weight: float = Field(default=0.0, ge=0, description=(
+    balance_weight: float = Field(default=3000.0, ge=0, description=(
         "beyond the thesis: weight of E_balance, the body's centre of mass too near or beyond the edge of the "
         "polygon its floor contacts span [px per m]; only with `floor`; 0: off"))
     balance_margin: float = Field(default=0.05, description=(
