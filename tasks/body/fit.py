@@ -19,8 +19,9 @@ stood (the cheapest counts, so the other may swivel, drag or lift); and E_balanc
 of mass, seen from above, stays inside the polygon the floor contacts span (a silhouette
 barely sees the body lean towards or away from the camera; a standing actor cannot lean far
 without falling). The synthetic routines are not balanced everywhere (their fold, their step
-into warrior 2 and their tree hold the centre of mass 15-57 cm off the support); E_balance
-still lowers their errors there.
+into warrior 2 and their tree hold the centre of mass 15-57 cm off the support): on yoga
+E_balance still lowers the fold's errors, and in warrior 2 and the tree it lowers MPJPE but
+raises PA-MPJPE (the hips go over the standing foot, the routine's do not).
 
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
