@@ -295,7 +295,10 @@ def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_on
         ctx2, again = augment(seq, st, r, out_dir=None)
     ran = set(ctx2.result.ran)
     assert ran and not any("/samples/" in n or n.endswith("albedo/0") or "/raw/0/" in n for n in ran)
-    assert any(n.startswith("light/lights/") for n in ran) and not any(n.startswith(("synth/", "segment/")) for n in ran)
+    assert all(n.startswith("light/") for n in ran), sorted(ran)
+    # the final lights change unless the refined run had kept round 0's anyway (which round fits
+    # best depends on the numerics of the machine's scipy)
+    assert any(n.startswith("light/lights/") for n in ran) == (m["albedo_round"] != 0), (m["albedo_round"], sorted(ran))
 
 
 def test_the_round_whose_lights_fit_best_is_kept(scene, samples):
