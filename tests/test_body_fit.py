@@ -78,6 +78,46 @@ def test_proxy_silhouette_agrees_with_the_full_mesh(rig):
     assert len(rig.proxy_faces) < len(rig.faces) / 5
 
 
+def test_rasteriser_fills_the_pixels_whose_centres_the_triangles_cover():
+    """Against a point-in-triangle test at every pixel centre: the union of random, overlapping
+    triangles of either winding (no even-odd holes), only the camera-facing ones with `cull`,
+    points far off or behind the camera (non-finite) harmless, bad faces refused."""
+    from tasks.body.silhouette import Rasteriser, rasterise
+
+    rng = np.random.default_rng(5)
+    w, h = 61, 47
+    uv = rng.uniform(-10, 70, (40, 2))
+    faces = rng.integers(0, 40, (30, 3))
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    p = np.stack([xx.ravel(), yy.ravel()], 1)
+
+    def side(a, b):
+        return (b[0] - a[0]) * (p[:, 1] - a[1]) - (b[1] - a[1]) * (p[:, 0] - a[0])
+
+    def reference(cull: bool) -> np.ndarray:
+        out = np.zeros(len(p), bool)
+        for f in faces:
+            a, b, c = uv[f]
+            area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+            if area == 0 or (cull and area < 0):
+                continue
+            s = np.sign(area)
+            out |= (s * side(a, b) >= 0) & (s * side(b, c) >= 0) & (s * side(c, a) >= 0)
+        return out.reshape(h, w)
+
+    for cull in (False, True):
+        got = Rasteriser(faces, w, h, len(uv), cull=cull)(uv).astype(bool)
+        ref = reference(cull)
+        assert ref.sum() > 200 and (got != ref).sum() <= 2  # float32 corners: a centre on an edge may go either way
+    assert np.array_equal(rasterise(uv, faces, w, h), Rasteriser(faces, w, h, len(uv))(uv))
+    bad = uv.copy()
+    bad[0] = (np.nan, np.inf)
+    assert Rasteriser(faces, w, h, len(uv))(bad).shape == (h, w)
+    with pytest.raises(InputError, match="faces index points"):
+        Rasteriser(faces, w, h, 10)
+
+
 def test_fit_view_scales_the_camera():
     from tasks.body.silhouette import fit_view
 

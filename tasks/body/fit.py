@@ -46,11 +46,11 @@ from schemas.edits import PoseKeyframe
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
-from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, J, joint_index, within_limits
+from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
 from tasks.body.keypoints import Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
-from tasks.body.rig import Poser, Rig, RigParams, build_rig, joint_transforms
-from tasks.body.silhouette import FitView, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
+from tasks.body.rig import Poser, Rig, RigParams, build_rig
+from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
 from tasks.camera import Camera
 
@@ -224,7 +224,8 @@ class Target:
             raise InputError(f"frame {frame}: the actor's mask is empty; a body cannot be fitted to it")
         self.extent = ext
         self.box = np.asarray(cv2.boundingRect(self.mask), np.float64)  # x, y, w, h
-        self.buf = np.zeros_like(self.mask)
+        self._raster: Rasteriser | None = None
+        self._raster_faces: np.ndarray | None = None
         self.keypoints: KeypointTerms | None = None
         if keypoints is not None:
             if (keypoints.width, keypoints.height) != (camera.width, camera.height):
@@ -236,15 +237,30 @@ class Target:
             self.keypoints = kt if kt.active else None
 
     def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(h, w) uint8 {0, 1}: the silhouette of the closed mesh (points (P, 3), faces (Q, 3)),
+        the union of its triangles facing the camera; the buffer is reused by the next call."""
+        r = self._raster
+        if r is None or self._raster_faces is not faces or r.points != len(points):
+            r = self._raster = Rasteriser(faces, self.view.width, self.view.height, len(points), cull=True)
+            self._raster_faces = faces
         uv, _ = self.view.project(points)
-        tri = uv[faces]
-        a = (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1]) - (tri[:, 1, 1] - tri[:, 0, 1]) * (tri[:, 2, 0] - tri[:, 0, 0])
-        # a closed surface's silhouette is the union of its triangles facing one way
-        return rasterise(uv, faces[a > 0], self.view.width, self.view.height, self.buf)
+        return r(uv)
 
 
 _ARMS = tuple((INDEX[f"upperarm01.{s}"], INDEX[f"lowerarm01.{s}"], INDEX[f"wrist.{s}"]) for s in "LR")
 _CHEST = INDEX["spine01"]
+
+
+def _chain(j: int) -> tuple[int, ...]:
+    """Joint j and its ancestors, root first."""
+    out = []
+    while j >= 0:
+        out.append(j)
+        j = PARENTS[j]
+    return tuple(reversed(out))
+
+
+_CHEST_CHAIN = _chain(_CHEST)
 
 
 def reach_excess(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.ndarray, joints: np.ndarray,
@@ -253,8 +269,10 @@ def reach_excess(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.nd
     the shoulder points behind the chest's frontal plane beyond `behind` (sines, summed).
     heads (J, 3) rest joint heads [m]; root_translation (3,) [m]; rotvecs (J, 3) [rad]; joints
     (J, 3) the posed joint positions [m]."""
-    GR, _ = joint_transforms(heads, root_translation, rotvecs)
-    back = GR[_CHEST][:, 1]  # the chest's rest +Y (the body's back) in the world
+    rot = np.eye(3)
+    for m in Rotation.from_rotvec(np.asarray(rotvecs, np.float64)[list(_CHEST_CHAIN)]).as_matrix():
+        rot = rot @ m  # the chest's world rotation: its chain's local rotations, root first
+    back = rot[:, 1]  # the chest's rest +Y (the body's back) in the world
     total = 0.0
     for shoulder, *ends in _ARMS:
         d = joints[ends] - joints[shoulder]

@@ -167,6 +167,19 @@ def build_rig(body: BodyModel, shape: Shape, params: RigParams) -> Rig:
                cap_ignore=cap_ignore_table())
 
 
+def _levels() -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The major joints by depth in the kinematic tree, with their parents."""
+    depth = []
+    for j in range(J):  # MAJOR_JOINTS lists every parent before its children
+        depth.append(0 if PARENTS[j] < 0 else depth[PARENTS[j]] + 1)
+    d = np.asarray(depth)
+    levels = [np.flatnonzero(d == k) for k in range(d.max() + 1)]
+    return levels, [np.asarray([PARENTS[j] for j in js]) for js in levels]
+
+
+_LEVELS, _LEVEL_PARENTS = _levels()
+
+
 def joint_transforms(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rigid motions rest -> posed of the J major joints: rotations (J, 3, 3) and translations
     (J, 3) [m], so that a rest point x of joint j goes to R[j] x + t[j]."""
@@ -175,22 +188,21 @@ def joint_transforms(heads: np.ndarray, root_translation: np.ndarray, rotvecs: n
         raise InputError(f"rotvecs must have shape ({J}, 3), got {r.shape}")
     local = Rotation.from_rotvec(r).as_matrix()
     h = np.asarray(heads, np.float64)
+    off = h - np.einsum("jab,jb->ja", local, h)  # each joint's rotation about its own head
     GR = np.empty((J, 3, 3))
     Gt = np.empty((J, 3))
-    for j in range(J):  # MAJOR_JOINTS lists every parent before its children
-        p = PARENTS[j]
-        if p < 0:
-            GR[j] = local[j]
-            Gt[j] = np.asarray(root_translation, np.float64) + h[j] - local[j] @ h[j]
-        else:
-            GR[j] = GR[p] @ local[j]
-            Gt[j] = GR[p] @ (h[j] - local[j] @ h[j]) + Gt[p]
+    root = _LEVELS[0]
+    GR[root] = local[root]
+    Gt[root] = np.asarray(root_translation, np.float64) + off[root]
+    for js, ps in zip(_LEVELS[1:], _LEVEL_PARENTS[1:]):  # a whole depth of the tree at once
+        GR[js] = GR[ps] @ local[js]
+        Gt[js] = np.einsum("jab,jb->ja", GR[ps], off[js]) + Gt[ps]
     return GR, Gt
 
 
 def skin(points: np.ndarray, weights: np.ndarray, GR: np.ndarray, Gt: np.ndarray) -> np.ndarray:
     """Linear blend skinning of rest `points` (P, 3) with `weights` (P, J): (P, 3) float64."""
-    M = np.einsum("pj,jab->pab", weights, GR)  # blended rotations, P x 3 x 3
+    M = (weights @ GR.reshape(len(GR), 9)).reshape(-1, 3, 3)  # blended rotations, P x 3 x 3
     return np.einsum("pab,pb->pa", M, points) + weights @ Gt
 
 

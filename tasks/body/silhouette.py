@@ -2,9 +2,12 @@
 
 Fitting resolution: the frame scaled so that its height is `fit_height` pixels (default 540:
 960x540 for a 16:9 frame; a standing actor spans ~300-400 px), the camera's intrinsics
-scaled with it. The model silhouette is the union of the proxy mesh's triangles, each
-filled with `cv2.fillConvexPoly` at 1/16 px precision: a single `fillPoly` over a mesh fills
-even-odd, so overlapping triangles would punch holes into it.
+scaled with it. The model silhouette is the union of the proxy mesh's triangles: a pixel is
+inside when its centre lies in one of them (edges included). A small warp kernel fills them,
+one span per triangle and row, on the CPU: a single `cv2.fillPoly` over a mesh fills
+even-odd, so overlapping triangles would punch holes into it, and a `cv2.fillConvexPoly` call
+per triangle spent ~5 µs of call overhead on each of the ~1,200 front-facing ones (half of a
+pose fit's time), and draws half a pixel wider than the triangles.
 """
 
 from __future__ import annotations
@@ -17,8 +20,107 @@ import numpy as np
 from schemas.errors import InputError
 from tasks.camera import Camera
 
-_SHIFT = 4
-_ONE = 1 << _SHIFT
+_KERNEL = None
+
+
+def _quiet(wp) -> None:
+    """Keep warp's banner and per-module load timings (INFO) off stdout."""
+    import logging
+
+    wp.config.quiet = True
+    wp.config.log_level = max(int(wp.config.log_level), logging.WARNING)
+
+
+def _kernel():
+    """The span-filling kernel, compiled on first use (cached under ~/.cache/warp)."""
+    global _KERNEL
+    if _KERNEL is None:
+        import warp as wp
+
+        _quiet(wp)
+
+        @wp.func
+        def widen(p: wp.vec2, q: wp.vec2, py: float, span: wp.vec2) -> wp.vec2:
+            # span [lo, hi] grown by where edge p-q meets the row through py, if it does
+            lo = span[0]
+            hi = span[1]
+            if (p[1] <= py and q[1] >= py) or (q[1] <= py and p[1] >= py):
+                if q[1] != p[1]:
+                    x = p[0] + (py - p[1]) * (q[0] - p[0]) / (q[1] - p[1])
+                    lo = wp.min(lo, x)
+                    hi = wp.max(hi, x)
+                else:
+                    lo = wp.min(lo, wp.min(p[0], q[0]))
+                    hi = wp.max(hi, wp.max(p[0], q[0]))
+            return wp.vec2(lo, hi)
+
+        @wp.kernel
+        def fill(uv: wp.array(dtype=wp.vec2), faces: wp.array(dtype=wp.int32, ndim=2), cull: int,
+                 img: wp.array(dtype=wp.uint8, ndim=2)):
+            k = wp.tid()
+            a = uv[faces[k, 0]]
+            b = uv[faces[k, 1]]
+            c = uv[faces[k, 2]]
+            if cull != 0:
+                if (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]) <= 0.0:
+                    return
+            h = img.shape[0]
+            w = img.shape[1]
+            y0 = wp.max(int(wp.ceil(wp.min(wp.min(a[1], b[1]), c[1]) - 0.5)), 0)
+            y1 = wp.min(int(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5)), h - 1)
+            for y in range(y0, y1 + 1):
+                py = float(y) + 0.5
+                span = wp.vec2(1.0e30, -1.0e30)
+                span = widen(a, b, py, span)
+                span = widen(b, c, py, span)
+                span = widen(c, a, py, span)
+                x0 = wp.max(int(wp.ceil(span[0] - 0.5)), 0)
+                x1 = wp.min(int(wp.floor(span[1] - 0.5)), w - 1)
+                for x in range(x0, x1 + 1):
+                    img[y, x] = wp.uint8(1)
+
+        _KERNEL = fill
+    return _KERNEL
+
+
+class Rasteriser:
+    """Fills the union of a fixed set of triangles (`faces` (Q, 3) into a point array) into a
+    (height, width) uint8 {0, 1} image, again and again: the buffers stay allocated, so one
+    fill of ~1,200 triangles at 960x540 costs about a millisecond. With `cull`, only the
+    triangles whose image-space corners turn clockwise on screen (positive area with y down:
+    the side a closed surface shows the camera, in the rig's winding) are filled."""
+
+    def __init__(self, faces: np.ndarray, width: int, height: int, points: int, cull: bool = False) -> None:
+        import warp as wp
+
+        _quiet(wp)  # before warp's first array: it would announce itself on stdout
+        f = np.ascontiguousarray(faces, np.int32)
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise InputError(f"rasterise: faces must be (Q, 3), got {f.shape}")
+        if len(f) and (f.min() < 0 or f.max() >= points):
+            raise InputError(f"rasterise: faces index points 0..{points - 1}, got indices {f.min()}..{f.max()}")
+        self.width, self.height, self.points, self.cull = int(width), int(height), int(points), bool(cull)
+        self.image = np.zeros((self.height, self.width), np.uint8)
+        self._uv = np.zeros((self.points, 2), np.float32)
+        self._faces = f
+        self._w = (wp.array(self._uv, dtype=wp.vec2, device="cpu", copy=False),
+                   wp.array(self._faces, dtype=wp.int32, device="cpu", copy=False),
+                   wp.array(self.image, dtype=wp.uint8, device="cpu", copy=False))
+
+    def __call__(self, uv: np.ndarray) -> np.ndarray:
+        """The filled image for pixel positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5,
+        0.5)); the returned array is this rasteriser's buffer, overwritten by the next call."""
+        import warp as wp
+
+        u = np.asarray(uv)
+        if u.shape != (self.points, 2):
+            raise InputError(f"rasterise: expected ({self.points}, 2) pixel positions, got {u.shape}")
+        # far-off or non-finite points (behind the camera) clamped a few images away: the spans stay short
+        np.clip(np.nan_to_num(u, nan=-1e6, posinf=1e6, neginf=-1e6), -4.0 * self.width, 5.0 * self.width, out=self._uv)
+        self.image.fill(0)
+        if len(self._faces):
+            wp.launch(_kernel(), dim=len(self._faces), inputs=[self._w[0], self._w[1], int(self.cull), self._w[2]], device="cpu")
+        return self.image
 
 
 @dataclass(frozen=True)
@@ -64,20 +166,16 @@ def downscale_mask(mask: np.ndarray, view: FitView) -> np.ndarray:
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, width: int, height: int, out: np.ndarray | None = None) -> np.ndarray:
     """(height, width) uint8 {0, 1}: the union of the triangles `faces` (Q, 3) over pixel
-    positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5, 0.5)). `out`, if given, is cleared and reused."""
-    img = np.zeros((height, width), np.uint8) if out is None else out
-    if out is not None:
-        img.fill(0)
-    # cv2 puts pixel centres at integers, our cameras at +0.5 (pixel coordinates from the corner)
-    fixed = np.rint((np.clip(uv, -4 * width, 5 * width) - 0.5) * _ONE).astype(np.int32)
-    tri = fixed[faces]  # Q x 3 x 2
-    # cheap culling: triangles entirely outside the image
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
-    inside = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width * _ONE) & (lo[:, 1] < height * _ONE)
-    fill = cv2.fillConvexPoly
-    for t in tri[inside]:
-        fill(img, t, 1, cv2.LINE_8, _SHIFT)
-    return img
+    positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5, 0.5)); a pixel is inside when its
+    centre is. `out`, if given, receives the image and is returned. Fills many times over
+    the same faces go faster through a `Rasteriser`."""
+    img = Rasteriser(faces, width, height, len(uv))(uv)
+    if out is None:
+        return img
+    if out.shape != img.shape:
+        raise InputError(f"rasterise: out has shape {out.shape}, expected {img.shape}")
+    out[...] = img
+    return out
 
 
 def mismatch(model: np.ndarray, target: np.ndarray) -> int:
@@ -108,4 +206,4 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union else 1.0
 
 
-__all__ = ["FitView", "downscale_mask", "fit_view", "height_mismatch", "iou", "mismatch", "rasterise", "vertical_extent"]
+__all__ = ["FitView", "Rasteriser", "downscale_mask", "fit_view", "height_mismatch", "iou", "mismatch", "rasterise", "vertical_extent"]

@@ -69,17 +69,27 @@ class PoseSpace:
             o += g.size
         return out
 
+    @property
+    def rotation_map(self) -> np.ndarray:
+        """(J * 3, size - n_trans) float64: the linear map from the rotation parameters to the
+        flattened rotation vectors (each group's axes, split evenly over its joints)."""
+        m = self.__dict__.get("_rotation_map")
+        if m is None:
+            m = np.zeros((J * 3, self.size - self.n_trans))
+            o = 0
+            for g in self.groups:
+                for j in g.joints:
+                    m[3 * j:3 * j + 3, o:o + g.size] = g.axes.T / len(g.joints)
+                o += g.size
+            object.__setattr__(self, "_rotation_map", m)  # frozen: cached once, derived from the groups
+        return m
+
     def to_pose(self, x: np.ndarray, z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(root_translation (3,), rotvecs (J, 3)) float64 of parameters `x`; `z` is the root
         height when the floor sets it."""
         x = np.asarray(x, np.float64)
         t = np.array([x[0], x[1], z if self.floor else x[2]])
-        r = np.zeros((J, 3))
-        o = self.n_trans
-        for g in self.groups:
-            v = x[o:o + g.size] @ g.axes
-            o += g.size
-            r[list(g.joints)] = v / len(g.joints)
+        r = (self.rotation_map @ x[self.n_trans:]).reshape(J, 3)
         return t, r
 
     def from_pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> np.ndarray:
