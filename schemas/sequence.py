@@ -122,6 +122,11 @@ class BodySpec(_Model):
         default="blocks", description="pose optimiser: Nelder-Mead per block of the kinematic tree, or the thesis' one simplex over all DOF")
     truth_init: bool = Field(
         default=False, description="synthetic sequences: start from the true pose at the initial-pose frames (an upper bound, for evaluation)")
+    shape_views: int = Field(default=1, ge=1, le=8, description=(
+        "frames the shape is fitted over: the initial pose's and shape_views - 1 more, shape_view_gap_s apart, to "
+        "which the pose is first tracked (every shape_track_s); 1: the thesis' single reference frame"))
+    shape_view_gap_s: float = Field(default=2.0, gt=0, description="seconds between the shape's frames")
+    shape_track_s: float = Field(default=0.4, gt=0, description="seconds between the frames the pose is tracked through to reach them")
     keypoints: bool = Field(default=True, description=(
         "also fit each frame's body keypoints, found by a learned 2D/3D pose detector (BlazePose): they tell a limb "
         "in front from one behind and the body's front from its back, which a silhouette cannot; false: silhouettes "

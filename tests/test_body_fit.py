@@ -61,7 +61,7 @@ def test_rig_matches_anny_forward(body, rig):
     assert 1.4 < rig.stature < 2.1
 
 
-def test_proxy_silhouette_agrees_with_the_full_mesh(rig):
+def test_proxy_silhouette_agrees_with_the_full_mesh(body, rig):
     from tasks.body.rig import Poser
     from tasks.body.silhouette import fit_view, iou, rasterise
 
@@ -76,6 +76,15 @@ def test_proxy_silhouette_agrees_with_the_full_mesh(rig):
     assert full.sum() > 3000
     assert iou(full, proxy) > 0.95
     assert len(rig.proxy_faces) < len(rig.faces) / 5
+    # the decimated proxy cuts inside the curved surface; inflated by proxy_inflate it covers
+    # about what the full mesh does, where the bare one fell short
+    from tasks.body.rig import RigParams, build_rig
+
+    assert 0.0002 < rig.proxy_inflate < 0.003
+    bare = build_rig(body, SHAPE, RigParams(inflate=False))
+    assert bare.proxy_inflate == 0.0 and np.allclose(bare.proxy_rest, bare.vertices[bare.proxy_index])
+    bare_sil = rasterise(view.project(Poser(bare).pose(np.zeros(3), r).proxy)[0], bare.proxy_faces, view.width, view.height)
+    assert abs(proxy.sum() / full.sum() - 1) < 0.5 * abs(bare_sil.sum() / full.sum() - 1)
 
 
 def test_rasteriser_fills_the_pixels_whose_centres_the_triangles_cover():
@@ -390,6 +399,68 @@ def test_shape_estimation_recovers_stature(body):
     got = build_rig(body, fit.shape, RigParams())
     assert abs(got.stature - truth.stature) < 0.04
     assert fit.energy_macro < 0.5 * fit.energy_initial and fit.iou > 0.9
+
+
+@pytest.mark.parametrize("limb", ["arm.L", "leg.R"])
+def test_straight_reach_points_the_straight_limb_at_the_old_end(rig, limb):
+    """The straightened limb points from its shoulder (hip) where its wrist (ankle) was; its
+    elbow (knee) and wrist (ankle) are at rest and no other parameter moves."""
+    from tasks.body.fit import _LIMBS, straight_reach
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    space = make_space(rig.heads, True)
+    top, mid, end = _LIMBS[limb]
+    r = np.zeros((J, 3))
+    r[0] = (0.1, 0.0, 0.6)
+    r[top] = (0.5, -0.4, 0.2)
+    r[mid] = (1.1, 0.2, 0.0) if limb.startswith("arm") else (-1.0, 0.0, 0.1)
+    x = space.from_pose(np.zeros(3), r)
+    poser = Poser(rig)
+    before = poser.pose(*space.to_pose(x)).joints
+    y = straight_reach(space, poser.heads, x, limb)
+    t2, r2 = space.to_pose(y)
+    after = poser.pose(t2, r2).joints
+    assert np.abs(r2[[mid, end]]).max() < 1e-9
+    d0, d1 = before[end] - before[top], after[end] - after[top]
+    assert d0 @ d1 / np.linalg.norm(d0) / np.linalg.norm(d1) > 0.9999
+    moved = set(np.flatnonzero(np.abs(y - x) > 1e-9))
+    assert moved <= set(space.blocks[limb]) and moved
+    assert np.allclose(after[top], before[top])
+
+
+def test_shape_over_several_views(body):
+    """The pose tracked from the reference frame through two more frames (arms rising, the body
+    turning), the shape fitted over the reference and the last: every view fits, E_shape falls,
+    the shape is nearer the truth than the average body, and a track without its masks is refused."""
+    from tasks.body.export import shape_errors
+    from tasks.body.fit import PoseFit, ShapeFitParams, EnergyParams, estimate_shape
+    from tasks.body.rig import Poser, RigParams, build_rig
+
+    truth = build_rig(body, Shape(macro={"height": 0.75, "weight": 0.65, "gender": 0.2}), RigParams())
+    cam = _camera(480, 360, frames=3)
+    poses = []
+    for k in range(3):
+        r = np.zeros((J, 3), np.float32)
+        r[INDEX["upperarm01.L"]] = (0, -0.35 * k, 0)
+        r[INDEX["upperarm01.R"]] = (0, 0.35 * k, 0)
+        r[0] = (0, 0, 0.15 * k)
+        poses.append(r)
+    masks = [_truth_mask(truth, cam, k, np.zeros(3), r) for k, r in enumerate(poses)]
+    lift = -Poser(truth).pose(np.zeros(3), poses[0]).proxy[:, 2].min()
+    init = PoseFit(root_translation=np.array([0, 0, lift], np.float32), rotvecs=poses[0], frame=0, energy=0, e_s=0, e_t=0,
+                   e_i=0, iou=0, evaluations=0, seconds=0.0)
+    params = ShapeFitParams(frame=0, energy=EnergyParams(fit_height=360), macro_evals=120, micro_evals=0, track=(1, 2), views=(2,))
+    fit = estimate_shape(init, masks[0], cam, body, params, track_masks=masks[1:])
+    assert fit.views == (0, 2) and min(fit.view_iou) > 0.9
+    assert fit.energy_micro <= 1.02 * fit.energy_initial  # the joint pass starts from the single-frame shape
+    got = shape_errors(build_rig(body, fit.shape, RigParams()), truth.vertices, truth.heads)
+    average = shape_errors(build_rig(body, Shape(), RigParams()), truth.vertices, truth.heads)
+    assert abs(got["stature_error_cm"]) < 4 and got["tpose_vertex_mm"] < 0.6 * average["tpose_vertex_mm"]
+    with pytest.raises(InputError, match="track masks"):
+        estimate_shape(init, masks[0], cam, body, params, track_masks=masks[1:2])
+    with pytest.raises(ValueError, match="not tracked frames"):
+        ShapeFitParams(frame=0, track=(1,), views=(2,))
 
 
 @pytest.mark.parametrize("method", ["blocks", "nelder-mead"])

@@ -77,6 +77,30 @@ def pose_chains(frames: list[int], anchors: list[int]) -> list[list[int]]:
     return chains
 
 
+def shape_frames(frames: list[int], ref: int, fps: float, views: int, gap_s: float, step_s: float) -> tuple[list[int], list[int]]:
+    """(track, views): the frames the shape fit tracks the pose through from the reference
+    frame `ref`, in order, every `step_s` seconds, and the `views - 1` of them `gap_s` seconds
+    apart that join its energy; forward where the sequence is long enough, else backward
+    (as far as it goes).
+
+    >>> shape_frames(list(range(30)), 0, 2.5, 3, 2.0, 0.4)
+    ([1, 2, 3, 4, 5, 6, 7, 8, 9, 10], [5, 10])
+    >>> shape_frames(list(range(12)), 10, 2.5, 2, 2.0, 0.4)
+    ([9, 8, 7, 6, 5], [5])
+    """
+    if views <= 1:
+        return [], []
+    step = max(1, round(step_s * fps))
+    gap = step * max(1, round(gap_s / step_s))
+    ahead = [f for f in sorted(frames) if f > ref]
+    behind = [f for f in sorted(frames, reverse=True) if f < ref]
+    way = ahead if len(ahead) >= gap * (views - 1) or len(ahead) >= len(behind) else behind
+    way = way[: gap * (views - 1)]
+    track = way[step - 1 :: step]
+    picked = way[gap - 1 :: gap]
+    return track, [f for f in picked if f in track]
+
+
 def build(ctx: Context) -> bool:
     seg = ctx.outputs.get("segment")
     if seg is None:
@@ -123,8 +147,17 @@ def build(ctx: Context) -> bool:
                                 inputs={"mask": masks[a.frame], "camera": camera, **kp(a.frame)}, edits={"edit": a},
                                 params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
         inits[a.frame] = Out(node.id)
-    shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera, **kp(ref.frame)},
-                         params=ShapeFitParams(frame=ref.frame, energy=energy, **({} if seq.spec.body.micro else {"micro_evals": 0})),
+    spec = seq.spec.body
+    track, views = shape_frames(indices, ref.frame, float(ing.get("fps") or 25.0), spec.shape_views, spec.shape_view_gap_s,
+                                spec.shape_track_s)
+    more: dict[str, Any] = {}
+    if track:
+        more["track_masks"] = [masks[f] for f in track]
+        if all(f in kps for f in track):
+            more["track_keypoints"] = [kps[f] for f in track]
+    shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera, **kp(ref.frame), **more},
+                         params=ShapeFitParams(frame=ref.frame, energy=energy, track=tuple(track), views=tuple(views),
+                                               **({} if spec.micro else {"micro_evals": 0})),
                          resources={"body": BODY}))
     rig = ctx.add(Node("body/rig", make_rig, STAGE, inputs={"fit": Out(shape.id)}, params=RigParams(), resources={"body": BODY}))
     ref_node = ctx.add(Node(f"body/pose/{ref.frame:06d}", reference_pose, STAGE, inputs={"fit": Out(shape.id)},

@@ -38,7 +38,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
@@ -49,7 +49,7 @@ from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
 from tasks.body.keypoints import Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
-from tasks.body.rig import Poser, Rig, RigParams, build_rig
+from tasks.body.rig import Poser, Rig, RigParams, build_rig, surface_normals
 from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
 from tasks.camera import Camera
@@ -84,8 +84,9 @@ class PoseFit:
 @dataclass(frozen=True)
 class ShapeFit:
     """The estimated shape and the reference frame's refined pose: shape; frame;
-    root_translation (3,) float32 [m]; rotvecs (J, 3) float32 [rad]; energies before and
-    after each stage (macro, micro); evaluations; seconds."""
+    root_translation (3,) float32 [m]; rotvecs (J, 3) float32 [rad]; energies (E_shape summed
+    over the views) before and after each stage (macro, micro); iou of the reference frame;
+    evaluations; seconds; the frames E_shape saw (the reference first) and each one's IoU."""
 
     shape: Shape
     frame: int
@@ -97,6 +98,8 @@ class ShapeFit:
     iou: float
     evaluations: int
     seconds: float
+    views: tuple[int, ...] = ()
+    view_iou: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,9 @@ class PoseFitParams(TaskParams):
     probe_rounds: int = Field(default=2, ge=1, description="blocks: compass-search moves kept at most")
     polish: float = Field(default=1.0, gt=0, le=1, description="blocks: evaluations of the later sweeps, as a fraction of block_evals")
     straighten: bool = Field(default=True, description="blocks: also start each limb straightened (elbow, wrist, knee, ankle at rest) and keep the better")
+    reach: bool = Field(default=True, description=(
+        "blocks: also start each limb straightened and turned at its shoulder or hip so that it points where its "
+        "wrist or ankle was (`straight_reach`), and keep the best"))
     guide_frame: int | None = Field(default=None, description="the keyframe whose pinned joints guide this frame (§4.4)")
     hinge: bool = Field(default=True, description="blocks: after each sweep, the root refitted with the thighs kept in their world orientation (a hip hinge)")
 
@@ -205,6 +211,22 @@ class ShapeFitParams(TaskParams):
     micro: tuple[str, ...] = MICRO_CHANGES
     micro_evals: int = Field(default=400, ge=0)
     pose: PoseFitParams = PoseFitParams(frame=0, sweeps=2, block_evals=60)
+    track: tuple[int, ...] = Field(default=(), description=(
+        "beyond the thesis: frames after (or before) the reference, in order, to which the pose is tracked "
+        "from it on the first shape guess, as the pose chains do (fit_pose); empty: the thesis' single frame"))
+    views: tuple[int, ...] = Field(default=(), description=(
+        "frames of `track` whose silhouettes join the reference frame's in E_shape (the sum over the frames), "
+        "each with its own pose refined between the stages"))
+    views_macro_evals: int = Field(default=120, ge=0, description="with views: MACRO evaluations of the stage over all of them")
+    views_micro_evals: int = Field(default=240, ge=0, description="with views: MICRO evaluations of the stage over all of them")
+
+    @model_validator(mode="after")
+    def _check_views(self) -> "ShapeFitParams":
+        if not set(self.views) <= set(self.track):
+            raise ValueError(f"shape views {sorted(set(self.views) - set(self.track))} are not tracked frames {list(self.track)}")
+        if self.frame in self.track or len(set(self.track)) != len(self.track):
+            raise ValueError(f"shape track {list(self.track)}: frames must be distinct and not the reference frame {self.frame}")
+        return self
 
 
 # --------------------------------------------------------------------------------------
@@ -491,6 +513,12 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 y[np.isin(idx, space.distal[name])] = 0.0
                 if not np.allclose(y, starts[0]):
                     starts.append(y)
+            if params.reach and sweep == 0 and name in _LIMBS:
+                # and straightened towards where its end (wrist, ankle) is: a limb that bent its
+                # elbow towards the camera while rising keeps the hand where the silhouette has it
+                y = straight_reach(space, energy.poser.heads, x, name)[idx]
+                if all(not np.allclose(y, s0) for s0 in starts):
+                    starts.append(y)
             if params.probe_rad > 0 and sweep == 0:
                 starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx, params.probe_rounds) for y0 in starts]
             best = None
@@ -503,6 +531,39 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
         if params.hinge:
             x = _hip_hinge(energy, x, free, steps, params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))
     return x
+
+
+#: limb blocks: (proximal joint, middle joint, end joint) - shoulder, elbow, wrist; hip, knee, ankle
+_LIMBS = {**{f"arm.{s}": (INDEX[f"upperarm01.{s}"], INDEX[f"lowerarm01.{s}"], INDEX[f"wrist.{s}"]) for s in "LR"},
+          **{f"leg.{s}": (INDEX[f"upperleg01.{s}"], INDEX[f"lowerleg01.{s}"], INDEX[f"foot.{s}"]) for s in "LR"}}
+
+
+def straight_reach(space: PoseSpace, heads: np.ndarray, x: np.ndarray, limb: str) -> np.ndarray:
+    """Parameters x with limb `limb` (a key of _LIMBS) straightened - its middle and end joints
+    at rest - and its proximal joint turned, about its head, by the smallest rotation that
+    points the straight limb where its end joint was: the limb's outline moves least while its
+    bend goes. heads (J, 3) rest joint heads [m]; x, the parameters; returns a copy."""
+    from tasks.body.rig import joint_transforms
+
+    top, mid, end = _LIMBS[limb]
+    t, r = space.to_pose(x, 0.0)
+    GR, Gt = joint_transforms(heads, t, r)
+    h = np.asarray(heads, np.float64)
+    pos = np.einsum("jab,jb->ja", GR, h) + Gt
+    want = pos[end] - pos[top]
+    r2 = r.copy()
+    r2[mid] = 0.0
+    r2[end] = 0.0
+    GR2, Gt2 = joint_transforms(heads, t, r2)
+    have = (GR2[end] @ h[end] + Gt2[end]) - (GR2[top] @ h[top] + Gt2[top])
+    if np.linalg.norm(want) < 1e-9 or np.linalg.norm(have) < 1e-9:
+        return space.from_pose(t, r2)
+    align, _ = Rotation.align_vectors(want[None], have[None])
+    parent = PARENTS[top]
+    Gp = GR[parent] if parent >= 0 else np.eye(3)
+    local = Gp.T @ align.as_matrix() @ Gp @ Rotation.from_rotvec(r[top]).as_matrix()
+    r2[top] = Rotation.from_matrix(local).as_rotvec()
+    return space.from_pose(t, r2)
 
 
 def _hip_hinge(energy: PoseEnergy, x: np.ndarray, free: set[int], steps: np.ndarray, evals: int) -> np.ndarray:
@@ -703,31 +764,46 @@ def _result(en: PoseEnergy, x: np.ndarray, frame: int, evals: int, seconds: floa
 
 # --------------------------------------------------------------------------------------
 # shape
-def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose) -> np.ndarray:
+def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose | list[Pose]) -> np.ndarray:
     """(V, 3) float64: anny's vertices for `shape` in `pose` - BodyModel.forward without the
-    normals, a third of its time, which the shape fit's hundreds of evaluations skip."""
+    normals, a third of its time, which the shape fit's hundreds of evaluations skip; (B, V, 3)
+    for a list of B poses, in one batched forward pass."""
     import roma
     import torch
 
+    poses = pose if isinstance(pose, list) else [pose]
+    n = len(poses)
     dt = body._dtype
-    deltas = torch.eye(4, dtype=dt).repeat(1, len(body.bone_labels), 1, 1)
-    deltas[:, body._major_bones, :3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(pose.rotvecs[None], dtype=dt))
-    deltas[:, 0, :3, 3] = torch.as_tensor(pose.root_translation, dtype=dt)
-    pheno = {k: torch.full((1,), float(v), dtype=dt) for k, v in zip(PHENOTYPES, shape.macro_vector())}
-    micro = torch.zeros((1, len(body.model.local_change_labels)), dtype=dt)
+    deltas = torch.eye(4, dtype=dt).repeat(n, len(body.bone_labels), 1, 1)
+    rot = np.stack([p.rotvecs for p in poses])
+    deltas[:, body._major_bones, :3, :3] = roma.rotvec_to_rotmat(torch.as_tensor(rot, dtype=dt))
+    deltas[:, 0, :3, 3] = torch.as_tensor(np.stack([p.root_translation for p in poses]), dtype=dt)
+    pheno = {k: torch.full((n,), float(v), dtype=dt) for k, v in zip(PHENOTYPES, shape.macro_vector())}
+    micro = torch.zeros((n, len(body.model.local_change_labels)), dtype=dt)
     if body._micro_cols:
-        micro[0, body._micro_cols] = torch.as_tensor([shape.micro.get(k, 0.0) for k in body.config.micro], dtype=dt)
+        micro[:, body._micro_cols] = torch.as_tensor([shape.micro.get(k, 0.0) for k in body.config.micro], dtype=dt)
     with torch.no_grad():
         out = body.model(pose_parameters=deltas, phenotype_kwargs=pheno, local_changes_kwargs=micro)
-    return out["vertices"][0].to(torch.float64).cpu().numpy()
+    v = out["vertices"].to(torch.float64).cpu().numpy()
+    return v if isinstance(pose, list) else v[0]
+
+
+@dataclass
+class ShapeView:
+    """One frame E_shape sees: its silhouette target and the body's pose there."""
+
+    frame: int
+    target: Target
+    pose: Pose
 
 
 class ShapeEnergy:
-    """E_shape = E_s + α E_h (Eq. 4.1) of shape parameters at a fixed pose."""
+    """E_shape = Σ_views E_s + α E_h (Eq. 4.1) of shape parameters, each view at its fixed pose
+    (the thesis: one view, the reference frame)."""
 
-    def __init__(self, body: BodyModel, rig: Rig, target: Target, pose: Pose, floor: bool, alpha: float,
+    def __init__(self, body: BodyModel, rig: Rig, views: list[ShapeView], floor: bool, alpha: float,
                  base: Shape, names: tuple[str, ...], kind: str) -> None:
-        self.body, self.rig, self.target, self.pose, self.floor, self.alpha = body, rig, target, pose, floor, alpha
+        self.body, self.rig, self.views, self.floor, self.alpha = body, rig, views, floor, alpha
         self.base, self.names, self.kind = base, names, kind
         self.evals = 0
 
@@ -738,71 +814,118 @@ class ShapeEnergy:
             return Shape(macro={**self.base.macro, **vals}, micro=self.base.micro)
         return Shape(macro=self.base.macro, micro={**self.base.micro, **vals})
 
+    def per_view(self, y: np.ndarray) -> list[float]:
+        """E_s + α E_h of each view [px]."""
+        verts = shaped_vertices(self.body, self.shape(y), [v.pose for v in self.views])
+        out = []
+        for v, view in zip(verts, self.views):
+            if self.floor:
+                v[:, 2] -= v[:, 2].min()
+            proxy = v[self.rig.proxy_index]
+            if self.rig.proxy_inflate:  # as the rig's proxy: out along the posed normals
+                proxy = proxy + self.rig.proxy_inflate * surface_normals(proxy, self.rig.proxy_faces)
+            sil = view.target.silhouette(proxy, self.rig.proxy_faces)
+            out.append(float(mismatch(sil, view.target.mask)) + self.alpha * height_mismatch(sil, view.target.extent))
+        return out
+
     def __call__(self, y: np.ndarray) -> float:
         self.evals += 1
         lo, hi = (0.0, 1.0) if self.kind == "macro" else LOCAL_CHANGE_RANGE
         out = float(np.sum(np.maximum(y - hi, 0) + np.maximum(lo - y, 0)))
-        v = shaped_vertices(self.body, self.shape(y), self.pose)
-        if self.floor:
-            v[:, 2] -= v[:, 2].min()
-        sil = self.target.silhouette(v[self.rig.proxy_index], self.rig.proxy_faces)
-        return float(mismatch(sil, self.target.mask)) + self.alpha * height_mismatch(sil, self.target.extent) + 1e4 * out
+        return float(sum(self.per_view(y))) + 1e4 * out
 
 
 @task(version=1)
 def estimate_shape(init: PoseFit, mask: np.ndarray, camera: Camera, body: BodyModel, params: ShapeFitParams,
-                   keypoints: Keypoints | None = None) -> ShapeFit:
+                   keypoints: Keypoints | None = None, track_masks: list[np.ndarray] | None = None,
+                   track_keypoints: list[Keypoints] | None = None) -> ShapeFit:
     """The body shape at the reference frame: MACRO phenotypes, the pose refined, MICRO local
     changes, the pose refined again (to the silhouette and, when given, the frame's
-    keypoints). mask: (H, W) bool at the camera's size."""
+    keypoints). mask: (H, W) bool at the camera's size.
+
+    With `params.track`, the pose is then tracked from the reference frame through those
+    frames (`track_masks`, (H, W) bool each, and `track_keypoints`, in the same order) on that
+    shape, and both stages run again, from it in finer steps, with the frames in
+    `params.views` joining E_shape: a body that stands with straight legs and its arms down
+    shows its outline but not where its knees, hips and shoulders are; raised arms, a turn or
+    a bend show them, and one shape must fit all. The energies returned are then those of
+    this second pass (all views)."""
     t0 = time.perf_counter()
     unknown = [k for k in params.micro if k not in body.config.micro]
     if unknown:
         raise InputError(f"shape micro parameters {unknown} are not in the body model's local changes")
+    masks = list(track_masks or [])
+    if len(masks) != len(params.track):
+        raise InputError(f"estimate_shape: params.track lists {len(params.track)} frames {list(params.track)}, "
+                         f"got {len(masks)} track masks")
+    kps: list[Keypoints | None] = list(track_keypoints) if track_keypoints is not None else [None] * len(masks)
+    if len(kps) != len(masks):
+        raise InputError(f"estimate_shape: {len(masks)} track masks, got {len(kps)} track keypoints")
     target = Target(mask, camera, params.frame, params.energy.fit_height, keypoints, params.energy)
     shape = _stature_phenotype(body, target, params.energy.floor, params.rig)
-    pose = init.pose()
     rig = build_rig(body, shape, params.rig)
+    views = [ShapeView(params.frame, target, init.pose())]
     evals = 0
 
     def stage(kind: str, names: tuple[str, ...], budget: int, start: float) -> None:
         nonlocal shape, evals
         base = shape
-        en = ShapeEnergy(body, rig, target, pose, params.energy.floor, params.alpha, base, names, kind)
+        en = ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, base, names, kind)
         y0 = np.asarray([base.macro.get(k, 0.5) if kind == "macro" else base.micro.get(k, 0.0) for k in names])
         y = _nelder_mead(en, y0, np.full(len(names), start), maxfev=budget)
         shape = en.shape(y)
         evals += en.evals
 
     def e_shape() -> float:
-        return ShapeEnergy(body, rig, target, pose, params.energy.floor, params.alpha, shape, (), "macro")(np.zeros(0))
+        return ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, shape, (), "macro")(np.zeros(0))
 
     def refine() -> None:
-        nonlocal rig, pose, evals
+        nonlocal rig, views, evals
         rig = build_rig(body, shape, params.rig)
         poser = Poser(rig)
         space = make_space(rig.heads, params.energy.floor)
-        en = PoseEnergy(rig, poser, space, target, params.energy.model_copy(update={"beta": 0.0}), None)
-        x = optimise_pose(en, space.from_pose(pose.root_translation, pose.rotvecs), params.pose)
-        _, t, r, _ = en.pose(x)
-        pose = Pose(t.astype(np.float32), r.astype(np.float32))
-        evals += en.evals
+        out = []
+        for v in views:
+            en = PoseEnergy(rig, poser, space, v.target, params.energy.model_copy(update={"beta": 0.0}), None)
+            x = optimise_pose(en, space.from_pose(v.pose.root_translation, v.pose.rotvecs), params.pose)
+            _, t, r, _ = en.pose(x)
+            out.append(ShapeView(v.frame, v.target, Pose(t.astype(np.float32), r.astype(np.float32))))
+            evals += en.evals
+        views = out
 
-    e0 = e_shape()
-    if params.macro:
-        stage("macro", params.macro, params.macro_evals, 0.15)
-    refine()
-    e_macro = e_shape()
-    if params.micro and params.micro_evals:
-        stage("micro", params.micro, params.micro_evals, 0.4)
+    def stages(macro_evals: int, micro_evals: int, macro_step: float, micro_step: float) -> tuple[float, float, float]:
+        e0 = e_shape()
+        if params.macro:
+            stage("macro", params.macro, macro_evals, macro_step)
         refine()
-    e_micro = e_shape()
+        e_macro = e_shape()
+        if params.micro and micro_evals:
+            stage("micro", params.micro, micro_evals, micro_step)
+            refine()
+        return e0, e_macro, e_shape()
+
+    energies = stages(params.macro_evals, params.micro_evals, 0.15, 0.4)  # the thesis: the reference frame
+    if params.track:
+        prev = PoseFit(root_translation=views[0].pose.root_translation, rotvecs=views[0].pose.rotvecs, frame=params.frame,
+                       energy=0.0, e_s=0.0, e_t=0.0, e_i=0.0, iou=0.0, evaluations=0, seconds=0.0)
+        for f, m, k in zip(params.track, masks, kps):  # the pose chains' way, on that shape
+            prev = fit_pose(rig, m, camera, prev, PoseFitParams(frame=f, energy=params.energy, method=params.pose.method), keypoints=k)
+            evals += prev.evaluations
+            if f in params.views:
+                views.append(ShapeView(f, Target(m, camera, f, params.energy.fit_height, k, params.energy), prev.pose()))
+        # then every view at once, from there, in finer steps
+        energies = stages(params.views_macro_evals, params.views_micro_evals if params.micro_evals else 0, 0.05, 0.15)
+    e0, e_macro, e_micro = energies
     shape = Shape(macro={k: round(v, 4) for k, v in shape.macro.items()}, micro={k: round(v, 4) for k, v in shape.micro.items()})
     rig = build_rig(body, shape, params.rig)
-    sil = target.silhouette(Poser(rig).pose(pose.root_translation, pose.rotvecs).proxy, rig.proxy_faces)
+    poser = Poser(rig)
+    ious = tuple(round(iou(v.target.silhouette(poser.pose(v.pose.root_translation, v.pose.rotvecs).proxy, rig.proxy_faces),
+                           v.target.mask), 6) for v in views)
+    pose = views[0].pose
     return ShapeFit(shape=shape, frame=params.frame, root_translation=pose.root_translation, rotvecs=pose.rotvecs,
-                    energy_initial=e0, energy_macro=e_macro, energy_micro=e_micro, iou=round(iou(sil, target.mask), 6),
-                    evaluations=evals, seconds=round(time.perf_counter() - t0, 3))
+                    energy_initial=e0, energy_macro=e_macro, energy_micro=e_micro, iou=ious[0],
+                    evaluations=evals, seconds=round(time.perf_counter() - t0, 3),
+                    views=tuple(v.frame for v in views), view_iou=ious)
 
 
 @task(version=1)

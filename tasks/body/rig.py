@@ -39,6 +39,9 @@ class RigParams(TaskParams):
 
     proxy_faces: int = Field(default=3000, ge=200, description="triangles of the decimated silhouette proxy (anny: 27,420)")
     capsule_quantile: float = Field(default=0.25, gt=0, lt=1, description="capsule radius: this quantile of a part's vertex distances to its bone, so capsules stay inside the skin")
+    inflate: bool = Field(default=True, description=(
+        "move the proxy's vertices out along their normals by how far it lies inside the full surface "
+        "(`proxy_inflation`, ~1-2 mm): its silhouette then covers what the full body's does"))
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,9 @@ class Rig:
     [m] rest joint heads; weights (V, J) float32 skinning weights onto MAJOR_JOINTS (rows sum
     to 1); body_part (V,) int8 dominant major joint; proxy_index (P,) int32 the vertices the
     silhouette proxy uses; proxy_faces (Q, 3) int32 its triangles (indices into proxy_index);
+    proxy_rest (P, 3) float32 [m] its rest vertices, moved `proxy_inflate` [m] out along their
+    normals: a decimated surface cuts inside the curved one it approximates, and a silhouette
+    a percent or two too small makes the fit stand the body nearer the camera;
     capsules: cap_joint (C,) int8 the joint that carries each, cap_p0, cap_p1 (C, 3) float32
     rest end points [m], cap_radius (C,) float32 [m]; cap_ignore (J, J) bool: pairs of parts
     that touch at rest and do not count as interpenetrating. shape: the body shape."""
@@ -61,6 +67,8 @@ class Rig:
     body_part: np.ndarray
     proxy_index: np.ndarray
     proxy_faces: np.ndarray
+    proxy_rest: np.ndarray
+    proxy_inflate: float
     cap_joint: np.ndarray
     cap_p0: np.ndarray
     cap_p1: np.ndarray
@@ -161,10 +169,46 @@ def build_rig(body: BodyModel, shape: Shape, params: RigParams) -> Rig:
     heads = rest.joints[0]
     part = body.body_part
     index, tri = decimate(verts, body.faces, params.proxy_faces)
+    delta = proxy_inflation(verts, body.faces, index, tri) if params.inflate else 0.0
+    proxy = verts[index].astype(np.float64) + delta * surface_normals(verts[index], tri)
     cj, c0, c1, cr = _capsules(verts, heads, part, params.capsule_quantile)
     return Rig(shape=shape, vertices=verts, faces=body.faces, heads=heads, weights=major_weights(body), body_part=part,
-               proxy_index=index, proxy_faces=tri, cap_joint=cj, cap_p0=c0, cap_p1=c1, cap_radius=cr,
-               cap_ignore=cap_ignore_table())
+               proxy_index=index, proxy_faces=tri, proxy_rest=proxy.astype(np.float32), proxy_inflate=round(float(delta), 6),
+               cap_joint=cj, cap_p0=c0, cap_p1=c1, cap_radius=cr, cap_ignore=cap_ignore_table())
+
+
+def surface_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float64 area-weighted unit vertex normals of a mesh (outward for anny's winding)."""
+    v = np.asarray(vertices, np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        n += np.stack([np.bincount(faces[:, k], fn[:, a], minlength=len(v)) for a in range(3)], axis=1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def proxy_inflation(vertices: np.ndarray, faces: np.ndarray, index: np.ndarray, tri: np.ndarray, mm: float = 1.0) -> float:
+    """How far [m] the proxy (vertices[index], triangles `tri`) lies inside the full surface
+    (vertices (V, 3) [m], faces), on average: the silhouette area it misses seen from four
+    sides 45 degrees apart (orthographic, `mm` millimetres per pixel) over the length of its
+    outline."""
+    import cv2
+
+    from tasks.body.silhouette import rasterise
+
+    v = np.asarray(vertices, np.float64)
+    missed = outline = 0.0
+    for yaw in np.radians([0.0, 45.0, 90.0, 135.0]):
+        c, s = np.cos(yaw), np.sin(yaw)
+        p = np.stack([c * v[:, 0] + s * v[:, 1], v[:, 2]], axis=1)
+        uv = (p - p.min(axis=0) + 0.01) / (mm / 1000.0)
+        w, h = (int(np.ceil(e)) + 1 for e in uv.max(axis=0) + 0.01 / (mm / 1000.0))
+        full = rasterise(uv, faces, w, h).copy()
+        prox = rasterise(uv[index], tri, w, h)
+        missed += float(full.sum()) - float(prox.sum())
+        contours, _ = cv2.findContours(prox, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+        outline += sum(cv2.arcLength(c, True) for c in contours)
+    return max(missed / max(outline, 1.0), 0.0) * mm / 1000.0
 
 
 def _levels() -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -222,7 +266,7 @@ class Poser:
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
         self.heads = rig.heads.astype(np.float64)
-        self.proxy_rest = rig.vertices[rig.proxy_index].astype(np.float64)
+        self.proxy_rest = rig.proxy_rest.astype(np.float64)
         self.proxy_w = rig.weights[rig.proxy_index].astype(np.float64)
         self.proxy_part = rig.body_part[rig.proxy_index].astype(np.int64)
         self.cap_joint = rig.cap_joint.astype(np.int64)

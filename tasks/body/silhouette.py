@@ -155,13 +155,18 @@ def fit_view(camera: Camera, frame: int, fit_height: int) -> FitView:
 
 
 def downscale_mask(mask: np.ndarray, view: FitView) -> np.ndarray:
-    """A (H, W) bool source-resolution mask at the fitting resolution, (h, w) uint8 in {0, 1}
-    (a fit pixel is inside when at least half its area is)."""
+    """A (H, W) bool source-resolution mask at the fitting resolution, (h, w) uint8 in {0, 1}:
+    a fit pixel is inside when more than half its area is, and when exactly half is, on every
+    other pixel (a checkerboard), so that the outline stays where it was - at a 2x reduction
+    half the pixels along an edge are ties, and counting them all in widened the silhouette by
+    a quarter of a pixel on every side."""
     m = np.asarray(mask)
     if m.ndim != 2:
         raise InputError(f"mask must be (H, W), got shape {m.shape}")
     small = cv2.resize(m.astype(np.float32), (view.width, view.height), interpolation=cv2.INTER_AREA)
-    return (small >= 0.5).astype(np.uint8)
+    tie = np.abs(small - 0.5) < 1e-4
+    yy, xx = np.indices(small.shape)
+    return ((small > 0.5 + 1e-4) | (tie & ((xx + yy) % 2 == 0))).astype(np.uint8)
 
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, width: int, height: int, out: np.ndarray | None = None) -> np.ndarray:
