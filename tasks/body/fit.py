@@ -23,6 +23,14 @@ into warrior 2 and their tree hold the centre of mass 15-57 cm off the support):
 E_balance still lowers the fold's errors, and in warrior 2 and the tree it lowers MPJPE but
 raises PA-MPJPE (the hips go over the standing foot, the routine's do not).
 
+The block optimiser starts each limb three ways and keeps the best: where it was, straightened
+(a limb bent towards the camera looks like a shorter straight one) and straightened towards
+where its hand or foot was (`straight_reach`: rising arms had bent their elbows 17-21 cm
+towards the camera with the hands in place). The silhouettes compare like with like: the
+proxy mesh is inflated by how far decimation cut inside the body, and the masks' half-covered
+fitting pixels are split evenly (tasks/body/silhouette.py); with both biases (-1.4 % of area
+each) the fit stood the body ~5 cm nearer the camera.
+
 Units: E_s and E_h in pixels at the fitting resolution (tasks/body/silhouette.py); E_t in
 the thesis' form Σ exp(δ|φ_t - φ_ref|) - 1 over the pose parameters (radians; the root
 translation counts `trans_weight` rad per metre); E_i in metres of penetration summed over
