@@ -153,8 +153,25 @@ def test_keypoints_tell_the_initial_pose_its_front_from_its_back(body, rig):
         fit = initial_pose(mask, cam, body, PoseKeyframe(frame=0, preset="arms_up"), params, keypoints)
         return float(np.degrees((Rotation.from_rotvec(fit.rotvecs[0]) * Rotation.from_rotvec(r[0]).inv()).magnitude()))
 
-    assert turn_error(None) > 90  # the silhouette alone takes the front for the back
     assert turn_error(kp) < 15
+    # the silhouette alone barely tells them apart: the actor facing the camera, turned the
+    # other way, covers the mask almost as well, and only the keypoints make it cost
+    from tasks.body.fit import PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.silhouette import iou
+    from tasks.body.space import make_space
+
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    front = r.copy()
+    front[0] = (0, 0, 0.3)
+
+    def energy(keypoints, rv):
+        en = PoseEnergy(rig, poser, space, Target(mask, cam, 0, 240, keypoints, params.energy), params.energy, None)
+        return en.terms(space.from_pose(np.zeros(3), rv))
+
+    e_back, e_front = energy(None, r), energy(None, front)
+    assert iou(e_front[4], Target(mask, cam, 0, 240).mask) > 0.85 and e_front[1] < e_back[1] + 400
+    assert energy(kp, front)[0] - energy(kp, r)[0] > 2 * abs(e_front[0] - e_back[0]) + 500
 
 
 def test_turn_term_follows_the_detected_shoulder_and_hip_lines(rig):
