@@ -1013,13 +1013,8 @@ class PosedBodyParams(TaskParams):
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) float32 area-weighted unit vertex normals."""
-    v = vertices.astype(np.float64)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    """(V, 3) float32 area-weighted unit vertex normals (`surface_normals`)."""
+    return surface_normals(vertices, faces).astype(np.float32)
 
 
 @task(version=1)

@@ -178,7 +178,8 @@ def build_rig(body: BodyModel, shape: Shape, params: RigParams) -> Rig:
 
 
 def surface_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) float64 area-weighted unit vertex normals of a mesh (outward for anny's winding)."""
+    """(V, 3) float64 area-weighted unit vertex normals of a mesh (outward for anny's winding;
+    0 for a vertex no face uses)."""
     v = np.asarray(vertices, np.float64)
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
     n = np.zeros_like(v)
@@ -311,4 +312,5 @@ class Poser:
         return out
 
 
-__all__ = ["Posed", "Poser", "Rig", "RigParams", "build_rig", "cap_ignore_table", "decimate", "joint_transforms", "major_weights", "skin"]
+__all__ = ["Posed", "Poser", "Rig", "RigParams", "build_rig", "cap_ignore_table", "decimate", "joint_transforms", "major_weights",
+           "proxy_inflation", "skin", "surface_normals"]

@@ -27,7 +27,7 @@ from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import INDEX
 from tasks.body.model import BodyModel, Shape
-from tasks.body.rig import Rig, RigParams, build_rig
+from tasks.body.rig import Rig, RigParams, build_rig, surface_normals
 
 log = logging.getLogger(__name__)
 
@@ -74,12 +74,8 @@ _KINDS: dict[str, dict[str, float]] = {
 
 
 def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals of the mesh (v (V, 3), f (F, 3)); 0 for an unused vertex."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    """(V, 3) float64 unit area-weighted vertex normals of the mesh (v (V, 3), f (F, 3)); 0 for an unused vertex."""
+    return surface_normals(v, f)
 
 
 def _cut_field(rig: Rig, kind: str) -> np.ndarray:
