@@ -69,24 +69,29 @@ class CameraSpec(_M):
 
 
 class SynthParams(TaskParams):
-    """A synthetic sequence's full recipe (defaults: `yoga`, which also sets `plant_feet`)."""
+    """A synthetic sequence's full recipe (defaults: `yoga`, which also sets `plant_feet` and `balance`)."""
 
     frames: int = Field(default=299, ge=1)
     width: int = Field(default=1920, ge=16)
     height: int = Field(default=1080, ge=16)
     fps: float = Field(default=25.0, gt=0)
     shape: Shape = Shape(macro={"gender": 0.35, "age": 0.62, "height": 0.55, "weight": 0.45, "muscle": 0.55})
+    # a routine an actor can hold: up from the fold and into warrior 2, and out of it into the
+    # tree, through the standing pose - no one lifts a foot out of a 1.2 m stance or steps
+    # out of a fold with the weight far ahead of the feet
     motion: tuple[MotionKey, ...] = (
         MotionKey(t=0.0, preset="mountain", yaw_deg=-35),
-        MotionKey(t=1.6, preset="mountain", yaw_deg=-35),
-        MotionKey(t=3.2, preset="arms_up", yaw_deg=-10),
-        MotionKey(t=4.6, preset="arms_up", yaw_deg=5),
-        MotionKey(t=6.4, preset="forward_fold", yaw_deg=25),
-        MotionKey(t=7.4, preset="forward_fold", yaw_deg=30),
-        MotionKey(t=9.0, preset="warrior2", yaw_deg=50),
-        MotionKey(t=10.0, preset="warrior2", yaw_deg=45),
-        MotionKey(t=11.4, preset="tree", yaw_deg=10),
-        MotionKey(t=12.4, preset="tree", yaw_deg=-20),
+        MotionKey(t=1.4, preset="mountain", yaw_deg=-35),
+        MotionKey(t=2.8, preset="arms_up", yaw_deg=-10),
+        MotionKey(t=3.8, preset="arms_up", yaw_deg=5),
+        MotionKey(t=5.2, preset="forward_fold", yaw_deg=25),
+        MotionKey(t=6.0, preset="forward_fold", yaw_deg=30),
+        MotionKey(t=7.0, preset="mountain", yaw_deg=35),
+        MotionKey(t=8.2, preset="warrior2", yaw_deg=50),
+        MotionKey(t=9.0, preset="warrior2", yaw_deg=45),
+        MotionKey(t=10.0, preset="mountain", yaw_deg=25),
+        MotionKey(t=11.0, preset="tree", yaw_deg=10),
+        MotionKey(t=12.0, preset="tree", yaw_deg=-20),
     )
     walk_path: tuple[tuple[float, float], ...] = Field(
         default=(), description="root (x, y) [m] waypoints walked at constant speed; empty: stand at the origin"
@@ -110,6 +115,12 @@ class SynthParams(TaskParams):
         description="move the root so that a foot on the floor stays where it stands while the body turns and "
                     "changes pose (keyframed `motion` only); otherwise the body turns about its pelvis and a standing foot slides",
     )
+    balance: bool = Field(
+        default=False,
+        description="with `plant_feet`: swing the legs about the hips so that the body's centre of mass stays over its "
+                    "feet, moving onto the standing foot before the other lifts (tasks/synth/stance.py); otherwise the "
+                    "interpolated key poses may lean 20-50 cm beyond the feet, as no actor can",
+    )
     bvh: str | None = Field(default=None, description="a BVH capture driving the body instead of `motion` (path relative to the spec)")
     bvh_start: int = Field(default=0, ge=0, description="first BVH frame used")
     seed: int = 0
@@ -124,12 +135,15 @@ class SynthParams(TaskParams):
         if self.plant_feet and (self.walk_path or self.random_motion is not None or self.bvh):
             raise ValueError("plant_feet works on keyframed `motion` standing in place; walk_path, random_motion and bvh "
                              "set the root path themselves")
+        if self.balance and not self.plant_feet:
+            raise ValueError("balance moves the pelvis over planted feet: it needs plant_feet")
         return self
 
 
 def yoga(**overrides: object) -> SynthParams:
-    """The defaults, with the feet planted: a yoga routine turns about the standing foot."""
-    return SynthParams.model_validate({"plant_feet": True, **overrides})
+    """The defaults, with the feet planted and the body balanced over them: a yoga routine turns
+    about the standing foot and holds its weight over its feet."""
+    return SynthParams.model_validate({"plant_feet": True, "balance": True, **overrides})
 
 
 def dynamic_light(**overrides: object) -> SynthParams:
