@@ -20,7 +20,7 @@ from tasks.body.model import Pose, Shape
 from tasks.synth.frame import BodyFrame, PoseFrameParams, pose_frame
 from tasks.synth.poses import POSES, interpolate, preset
 from tasks.synth.recipes import RECIPES, SynthParams, plan_sequence, walk
-from tasks.synth.stance import PlantParams, plant_feet
+from tasks.synth.stance import PlantParams, plant_feet, support_shift
 from tasks.synth.scene import REGIONS, ClothingParams, assign_regions, dress
 
 pytestmark = pytest.mark.body
@@ -138,6 +138,68 @@ def test_planted_feet_do_not_slide(body):
     # a following camera follows the corrected path, and a walk sets its own
     with pytest.raises(ValueError, match="plant_feet"):
         walk(plant_feet=True)
+
+
+def test_support_shift_moves_the_centre_of_mass_just_inside_the_feet():
+    square = np.array([[0, 0], [0.3, 0], [0.3, 0.2], [0, 0.2]], float)
+    assert np.array_equal(support_shift(np.array([[0.15, 0.1]]), square, 0.02), np.zeros(2))  # deep inside
+    d = support_shift(np.array([[0.5, 0.1]]), square, 0.02)  # 20 cm beyond the right edge: straight back in
+    assert np.allclose(d, [-0.22, 0.0])
+    d = support_shift(np.array([[0.4, 0.3]]), square, 0.02)  # beyond a corner: to the corner moved in
+    assert np.allclose(np.array([0.4, 0.3]) + d, [0.28, 0.18])
+    thin = np.array([[0, 0], [1.0, 0], [1.0, 0.01], [0, 0.01]], float)  # narrower than twice the margin
+    assert np.allclose(np.array([0.5, 0.5]) + support_shift(np.array([[0.5, 0.5]]), thin, 0.02), thin.mean(axis=0))
+    assert np.array_equal(support_shift(np.array([[3.0, 3.0]]), square[:2], 0.02), np.zeros(2))  # no area: nothing
+
+
+def test_swung_legs_move_the_feet_and_keep_the_soles(body):
+    """A leg swung by a shift moves its ankle by -shift relative to the pelvis in the floor plane,
+    keeps the hip-ankle distance and the foot's orientation; a leg of weight 0 stays as it was."""
+    from tasks.body.rig import joint_transforms
+    from tasks.synth.stance import swing_legs
+
+    heads = body.forward(Shape(), [Pose.rest()]).joints[0].astype(np.float64)
+    r = preset("warrior2")[None]
+    out = swing_legs(r, np.array([[0.08, -0.05]]), heads, np.array([[1.0, 0.0]]))
+    before, after = (joint_transforms(heads, np.zeros(3), x[0]) for x in (r, out))
+    at = [np.einsum("jab,jb->ja", GR, heads) + Gt for GR, Gt in (before, after)]
+    hip, ankle = joint_index("upperleg01.L"), joint_index("foot.L")
+    v0, v1 = at[0][ankle] - at[0][hip], at[1][ankle] - at[1][hip]
+    assert np.allclose(v1[:2] - v0[:2], [-0.08, 0.05], atol=1e-5)
+    assert np.isclose(np.linalg.norm(v0), np.linalg.norm(v1), atol=1e-5)
+    assert np.allclose(before[0][ankle], after[0][ankle], atol=1e-5)  # the sole as flat as it was
+    assert np.array_equal(out[0, joint_index("upperleg01.R")], r[0, joint_index("upperleg01.R")])  # weight 0
+    changed = np.flatnonzero(np.abs(out[0] - r[0]).max(axis=1) > 0)
+    assert set(changed) <= {hip, ankle}
+    with pytest.raises(ValueError, match="shift"):
+        swing_legs(r, np.zeros((2, 2)), heads, np.ones((1, 2)))
+
+
+def test_a_balanced_routine_stands_over_its_feet(body):
+    """A forward fold as keyed holds its centre of mass well ahead of its feet; balanced, the
+    pelvis moves back over them, the feet stay planted and flat, and only the legs change."""
+    from tasks.body.fit import balance_excess
+
+    keys = [{"t": 0.0, "preset": "mountain", "yaw_deg": 0}, {"t": 1.2, "preset": "forward_fold", "yaw_deg": 0},
+            {"t": 2.0, "preset": "forward_fold", "yaw_deg": 0}]
+    common = dict(frames=21, fps=10.0, width=64, height=48, plant_feet=True, motion=keys)
+    excess, plans = {}, {}
+    for balance in (False, True):
+        p = SynthParams(balance=balance, **common)
+        plans[balance] = plant_feet(plan_sequence(p), body, PlantParams(synth=p))
+        excess[balance] = np.array([balance_excess(pose_frame(plans[balance], body, PoseFrameParams(frame=i)).vertices
+                                                   .astype(np.float64), 0.02, 0.0) for i in range(21)])
+    assert excess[False].max() > 0.15  # the fold as keyed leans ~20 cm beyond the toes
+    assert excess[True].max() < 0.005
+    legs = [joint_index(n) for n in ("upperleg01.L", "foot.L", "upperleg01.R", "foot.R")]
+    rest = np.setdiff1d(np.arange(plans[True].rotvecs.shape[1]), legs)
+    assert np.array_equal(plans[True].rotvecs[:, rest], plans[False].rotvecs[:, rest])
+    c, h = _feet(body, plans[True], Shape())
+    # planted, both soles down (the foot's vertex centroid, which planting holds, includes the
+    # ankle's skin that follows the slanting shin: the sole under it moves ~1.6 cm)
+    assert h.max() < 0.01 and np.linalg.norm(c - c[0], axis=2).max() < 0.02
+    with pytest.raises(ValueError, match="plant_feet"):
+        SynthParams(balance=True)
 
 
 def test_clothing_regions(body):
