@@ -346,6 +346,20 @@ def contact_slide(height: np.ndarray, centre: np.ndarray, anchors: FootAnchors, 
     return float(min(cost[anchors.standing].min(), cap))
 
 
+def hull_halfplanes(hull: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit edge normals n (E, 2) and offsets (E,) of a convex polygon `hull` (H, 2), in
+    either winding (as cv2.convexHull returns it): a point x lies max(n x - off) outside it
+    (negative inside, exact; outside, a lower bound of its distance)."""
+    edge = np.roll(hull, -1, axis=0) - hull
+    length = np.linalg.norm(edge, axis=1)
+    ok = length > 1e-9
+    n = np.stack([edge[ok, 1], -edge[ok, 0]], axis=1) / length[ok, None]
+    off = np.einsum("ij,ij->i", n, hull[ok])
+    if (n @ hull.mean(axis=0) - off).max() > 0:  # the sign that puts the centroid inside
+        n, off = -n, -off
+    return n, off
+
+
 def balance_excess(proxy: np.ndarray, contact_m: float, margin: float) -> float:
     """E_balance before its weight [m]: how far the centre of mass, seen from above, lies
     beyond `margin` inside the support polygon - the convex hull of the proxy vertices within
@@ -359,14 +373,7 @@ def balance_excess(proxy: np.ndarray, contact_m: float, margin: float) -> float:
         return 0.0
     hull = cv2.convexHull(low.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     if len(hull) >= 3:
-        edge = np.roll(hull, -1, axis=0) - hull
-        length = np.linalg.norm(edge, axis=1)
-        ok = length > 1e-9
-        # outward normals of a hull cv2 returns in either winding: pick the sign that puts the centroid inside
-        n = np.stack([edge[ok, 1], -edge[ok, 0]], axis=1) / length[ok, None]
-        off = np.einsum("ij,ij->i", n, hull[ok])
-        if (n @ hull.mean(axis=0) - off).max() > 0:
-            n, off = -n, -off
+        n, off = hull_halfplanes(hull)
         return max(float((n @ com - off).max()) + margin, 0.0)
     a, b = hull[0], hull[-1]
     ab = b - a

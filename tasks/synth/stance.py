@@ -37,6 +37,7 @@ from schemas.task import task
 from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 from scipy.spatial.transform import Rotation
 
+from tasks.body.fit import hull_halfplanes
 from tasks.body.joints import J, PARENTS, joint_index
 from tasks.body.model import BodyModel, Pose
 from tasks.body.rig import joint_transforms
@@ -115,19 +116,6 @@ def track_feet(body: BodyModel, params: PlantParams, duration: float) -> FootTra
     return _measure(body, params, times, rot, xy)[0]
 
 
-def _outside(hull: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Outward unit edge normals n (E, 2) and offsets (E,) of a convex polygon (either winding):
-    a point x lies max(n x - off) [m] outside it (negative: inside, exact)."""
-    edge = np.roll(hull, -1, axis=0) - hull
-    length = np.linalg.norm(edge, axis=1)
-    ok = length > 1e-9
-    n = np.stack([edge[ok, 1], -edge[ok, 0]], axis=1) / length[ok, None]
-    off = np.einsum("ij,ij->i", n, hull[ok])
-    if (n @ hull.mean(axis=0) - off).max() > 0:
-        n, off = -n, -off
-    return n, off
-
-
 def support_shift(points: np.ndarray, support: np.ndarray, margin: float) -> np.ndarray:
     """`(2,) float64` [m]: the smallest move of the centre of mass (the mean of the body's
     vertices `points` (V, 2) in the floor plane, as E_balance of the body fit takes it) that
@@ -141,7 +129,7 @@ def support_shift(points: np.ndarray, support: np.ndarray, margin: float) -> np.
     hull = cv2.convexHull(support.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     if len(hull) < 3:
         return np.zeros(2)
-    n, off = _outside(hull)
+    n, off = hull_halfplanes(hull)
     x = com.copy()
     for _ in range(100):  # cyclic projection onto the half-planes n x <= off - margin
         over = n @ x - off + margin
