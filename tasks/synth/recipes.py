@@ -143,7 +143,8 @@ class SynthParams(TaskParams):
 def yoga(**overrides: object) -> SynthParams:
     """The defaults, with the feet planted and the body balanced over them: a yoga routine turns
     about the standing foot and holds its weight over its feet."""
-    return SynthParams.model_validate({"plant_feet": True, "balance": True, **overrides})
+    planted = overrides.get("plant_feet", True)  # balancing moves the pelvis over planted feet: off with them
+    return SynthParams.model_validate({"plant_feet": True, "balance": planted, **overrides})
 
 
 def dynamic_light(**overrides: object) -> SynthParams:
