@@ -109,13 +109,6 @@ def _grid(params: PlantParams, duration: float) -> np.ndarray:
     return times
 
 
-def track_feet(body: BodyModel, params: PlantParams, duration: float) -> FootTrack:
-    """Pose the recipe's motion every `step_s` seconds over [0, duration] and measure the feet."""
-    times = _grid(params, duration)
-    rot, xy = motion_at(params.synth, times, duration)
-    return _measure(body, params, times, rot, xy)[0]
-
-
 def support_shift(points: np.ndarray, support: np.ndarray, margin: float) -> np.ndarray:
     """`(2,) float64` [m]: the smallest move of the centre of mass (the mean of the body's
     vertices `points` (V, 2) in the floor plane, as E_balance of the body fit takes it) that
@@ -251,8 +244,8 @@ def plant_feet(plan: SequencePlan, body: BodyModel, params: PlantParams) -> Sequ
     if p.balance:
         heads = body.forward(p.shape, [Pose.rest()]).joints[0]
         track, support, _ = _measure(body, params, times, rot, xy0)
-        d = balance_shift(body, params, times, rot, xy0, heads, stance_weight(track, params), support)
         weight = stance_weight(track, params)
+        d = balance_shift(body, params, times, rot, xy0, heads, weight, support)
         rot = swing_legs(rot, d, heads, weight)
         at = lambda a: np.stack([np.interp(plan.times, times, a[:, k]) for k in (0, 1)], axis=1)  # noqa: E731
         rotvecs = swing_legs(plan.rotvecs, at(d), heads, at(weight))
@@ -264,4 +257,4 @@ def plant_feet(plan: SequencePlan, body: BodyModel, params: PlantParams) -> Sequ
     return dataclasses.replace(plan, rotvecs=rotvecs, root_xy=xy.astype(np.float32), K=K, R=R, t=t, light_pos=lp, light_rgb=lr)
 
 
-__all__ = ["FootTrack", "PlantParams", "balance_shift", "plant_feet", "plant_offsets", "support_shift", "swing_legs", "track_feet"]
+__all__ = ["FootTrack", "PlantParams", "balance_shift", "plant_feet", "plant_offsets", "support_shift", "swing_legs"]
