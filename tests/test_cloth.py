@@ -131,6 +131,26 @@ def test_the_garment_follows_the_moving_body_outside_it_and_deterministically(ri
     assert np.array_equal(again.positions, states[3].positions) and np.array_equal(again.velocities, states[3].velocities)
 
 
+def test_strain_limiting_keeps_the_shirt_from_stretching_with_the_skin(rig, coarse_shirt):
+    """Arms lowered from the rest pose: the skin under them stretches and the cloth pressed onto
+    it follows unless held; the strain limiter holds it (same run without it for comparison)."""
+    from tasks.cloth.sim import DrapeParams, EngineConfig, SimParams, drape, load_cloth_engine, simulate_frame
+
+    frames = [_pose(rig, a) for a in np.linspace(0.0, 0.6, 5)]
+    engine = load_cloth_engine(EngineConfig())
+    worst = {}
+    for limit in (None, 0.1):
+        p = SimParams(strain_limit=limit)
+        st = drape(coarse_shirt, rig, frames[0], engine, DrapeParams(sim=p, settle_frames=2))
+        top = [st.stretch_max]
+        for k in range(1, len(frames)):
+            st = simulate_frame(st, coarse_shirt, rig, frames[k - 1], frames[k], engine, p.model_copy(update={"frame": k}))
+            top.append(st.stretch_max)
+            assert st.inside_frac <= 0.01
+        worst[limit] = max(top)
+    assert worst[0.1] < 0.15 < worst[None] and worst[0.1] < 0.6 * worst[None], worst  # measured 0.11 vs 0.30
+
+
 @pytest.mark.body
 def test_a_body_that_jumps_gets_the_garment_put_back_on_it(rig, coarse_shirt):
     """A fitted body that jumps 1.5 m in one frame tears any garment; it is put back on the
@@ -145,6 +165,33 @@ def test_a_body_that_jumps_gets_the_garment_put_back_on_it(rig, coarse_shirt):
     s1 = simulate_frame(s0, coarse_shirt, rig, a, b, engine, SimParams(frame=1))
     assert "re-draped after an explosion" in s1.flagged and s1.inside_frac <= 0.02 and s1.stretch_p99 < 0.3
     assert abs(s1.positions.mean(0)[0] - s0.positions.mean(0)[0] - 1.5) < 0.05  # on the body where it jumped to
+
+
+def test_strain_limiting_pulls_overstretched_edges_back_and_leaves_the_rest_alone():
+    from tasks.cloth.sim import _edges, limit_strain
+
+    g = np.stack(np.meshgrid(np.arange(8.0), np.arange(8.0), indexing="ij"), -1).reshape(-1, 2) * 0.01
+    rest = np.column_stack([g, np.zeros(len(g))])
+    faces = np.array([[i * 8 + j, i * 8 + j + 1, (i + 1) * 8 + j] for i in range(7) for j in range(7)]
+                     + [[i * 8 + j + 1, (i + 1) * 8 + j + 1, (i + 1) * 8 + j] for i in range(7) for j in range(7)])
+    e = _edges(faces)
+    L0 = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    cap = 1.1 * L0
+    x = rest * [1.5, 1.0, 1.0]  # stretched 50 % along x
+    x[27] += [0.0, 0.0, 0.05]  # and one vertex pulled 5 cm out of the plane (pinched)
+
+    def excess(y):
+        return (np.linalg.norm(y[e[:, 0]] - y[e[:, 1]], axis=1) / cap - 1).max()
+
+    few, many = limit_strain(x, e, cap, 5), limit_strain(x, e, cap, 400)
+    assert excess(x) > 3 and excess(many) < 1e-3 < excess(few) < excess(x)
+    # the patch shrinks back about its middle: no drift of the whole
+    assert np.abs(many.mean(0) - x.mean(0)).max() < 0.005
+    # a garment within its caps comes back bit for bit; the input is not touched
+    slack = rest * 1.05
+    assert np.array_equal(limit_strain(slack, e, cap, 10), slack) and x[27, 2] == 0.05
+    with pytest.raises(InputError, match=r"\(E, 2\) edges and \(E,\) caps, got \(.*\) and \(3,\)"):
+        limit_strain(x, e, cap[:3], 4)
 
 
 def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():

@@ -6,6 +6,11 @@ collision pipeline then finds cloth-body contacts, with friction against the mes
 surface velocity, so the cloth is carried along instead of slipping. This is the mechanism
 newton supports for a deforming collider; kinematic body particles barely drag the cloth.
 
+After every solver step the cloth is strain-limited (Provot's isotropic limiter, interleaved
+with the push out of the body): the skinned body's surface stretches by up to 270 % under a
+raised arm, and VBD's few iterations let the cloth pressed onto it follow (single edges of a
+T-shirt reached 1,000 %); production cloth solvers cap strain the same way.
+
 One node per frame: the garment's state (positions, velocities) at the previous frame and the
 body at both frames in, the state at this frame out. Substep s of S sees the body linearly
 interpolated between the two frames and moving at their difference times the frame rate.
@@ -54,6 +59,13 @@ class SimParams(TaskParams):
         "directional strain limit against sag: no edge stays stretched beyond this fraction while the garment hangs "
         "(None: off, VBD alone)"))
     sag_band: float = Field(default=0.008, gt=0, description="height of the bands the top-down pass works through [m]")
+    strain_limit: float | None = Field(default=0.1, ge=0, description=(
+        "isotropic strain limiting (Provot 1995, as production cloth solvers do): after each solver step every edge "
+        "stretched beyond this fraction of its rest length is pulled back, in Jacobi passes interleaved with the push "
+        "out of the body. The skinned body's own surface stretches by up to 270 % under a raised arm, and the cloth "
+        "pressed onto it by the contacts follows it unless it is held (None: off)"))
+    strain_iterations: int = Field(default=8, ge=1, le=200, description="Jacobi passes of the strain limiter per round")
+    strain_rounds: int = Field(default=2, ge=1, le=20, description="rounds of (strain limiting, push out of the body) per solver step")
     tether_radius: float = Field(default=0.08, ge=0, description=(
         "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
@@ -175,6 +187,11 @@ class _Sim:
         self.sag_limit = params.sag_limit
         self.sag_band = params.sag_band
         self.dir_cap = rl * (1.0 + (params.sag_limit or 0.0))
+        self.strain = params.strain_limit
+        self.strain_iterations = params.strain_iterations
+        self.strain_rounds = params.strain_rounds if params.strain_limit is not None else 1
+        self.edges = self.dir_edges[: len(e)]
+        self.edge_cap = rl[: len(e)] * (1.0 + (params.strain_limit or 0.0))
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
         """Directional strain limiting against gravity's sag: vertices taken from the highest
@@ -211,6 +228,23 @@ class _Sim:
             m = cnt > 0
             x[m] += acc[m] / cnt[m, None]
         return x
+
+    def limit_strain(self, x: np.ndarray) -> np.ndarray:
+        """`limit_strain` over the garment's edges at (1 + strain_limit) x rest (off: x itself)."""
+        if self.strain is None:
+            return x
+        return limit_strain(x, self.edges, self.edge_cap, self.strain_iterations)
+
+    def push_out(self, x: np.ndarray, v: np.ndarray, vel: np.ndarray) -> None:
+        """Garment vertices inside the body (pinched in an armpit, or pulled in by the strain
+        limiter) put back on the skin `push_gap` out, their velocity into the skin removed; in place."""
+        c = query_mesh(self.wmesh, x, radius=0.05)
+        inside = (c.face >= 0) & (c.signed < 0)
+        if inside.any():
+            nrm = c.normal[inside]
+            x[inside] = c.point[inside] + self.push_gap * nrm
+            vn = np.einsum("ij,ij->i", v[inside] - vel[inside_body(c, inside, self.body_faces)], nrm)
+            v[inside] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
 
     def anchors(self, body: np.ndarray) -> np.ndarray:
         """(N, 3) float64: where each garment vertex sits on the body `body` (V, 3) as it sat on
@@ -253,7 +287,8 @@ class _Sim:
         """Simulate `duration` [s] in `substeps` steps while the body goes from body0 to body1
         (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and its fastest
         vertex's speed at the end [m/s]. After every solver step: the top-down sag limiter, the
-        motion constraints, then vertices left inside the body put back on the skin."""
+        motion constraints, then rounds of strain limiting and putting vertices left inside the
+        body back on the skin."""
         import warp as wp
 
         self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
@@ -278,14 +313,12 @@ class _Sim:
             q2 = self.hold_up(q)
             q2 = self.tether(q2, anc0 + float(a) * (anc1 - anc0)) if self.tethers else q2
             qd = (qd + (q2 - q) / dt) * max(0.0, 1.0 - damping * dt)
-            if self.push_gap is not None:  # vertices the solver left inside the body (pinched in an armpit) put back
-                c = query_mesh(self.wmesh, q2, radius=0.05)
-                inside = (c.face >= 0) & (c.signed < 0)
-                if inside.any():
-                    nrm = c.normal[inside]
-                    q2[inside] = c.point[inside] + self.push_gap * nrm
-                    vn = np.einsum("ij,ij->i", qd[inside] - vel[inside_body(c, inside, self.body_faces)], nrm)
-                    qd[inside] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
+            for _r in range(self.strain_rounds):  # strain limiting and the push out of the body, interleaved
+                q3 = self.limit_strain(q2)
+                qd += (q3 - q2) / dt
+                q2 = q3
+                if self.push_gap is not None:
+                    self.push_out(q2, qd, vel)
             self.s0.particle_q.assign(q2.astype(np.float32))
             self.s0.particle_qd.assign(qd.astype(np.float32))
         xo = self.s0.particle_q.numpy().astype(np.float32)
@@ -313,7 +346,7 @@ class ClothEngine:
         for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(garment.material.model_dump_json().encode())
-        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap"}).encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations", "strain_rounds"}).encode())
         key = h.hexdigest()
         if key not in self._sims:
             if len(self._sims) >= 2:  # a worker seldom alternates between more garments
@@ -327,6 +360,38 @@ def load_cloth_engine(config: EngineConfig) -> ClothEngine:
     quiet_warp()
 
     return ClothEngine(config)
+
+
+def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: int) -> np.ndarray:
+    """Isotropic strain limiting (Provot 1995): every edge longer than its cap shortened towards
+    it, both ends moved by half the excess along the edge, in `iterations` Jacobi passes (a vertex
+    takes the mean of its edges' corrections, so a pass is independent of edge order).
+
+    x (N, 3) float64 [m] positions; edges (E, 2) int vertex pairs; cap (E,) float64 [m] the
+    longest each edge may be. Returns new positions; edges within their caps are not touched
+    (a garment with none over comes back bit for bit)."""
+    x = np.array(x, np.float64)
+    edges = np.asarray(edges, np.int64)
+    cap = np.asarray(cap, np.float64)
+    if edges.ndim != 2 or edges.shape[1] != 2 or cap.shape != (len(edges),):
+        raise InputError(f"limit_strain: needs (E, 2) edges and (E,) caps, got {edges.shape} and {cap.shape}")
+    a, b = edges[:, 0], edges[:, 1]
+    n = len(x)
+    for _ in range(iterations):
+        d = x[b] - x[a]
+        L = np.sqrt(np.einsum("ij,ij->i", d, d))
+        over = np.flatnonzero(L > cap)
+        if not len(over):
+            break
+        ia, ib = a[over], b[over]
+        c = d[over] * (0.5 * (L[over] - cap[over]) / L[over])[:, None]
+        idx = np.concatenate([ia, ib])
+        cnt = np.bincount(idx, minlength=n)
+        hit = cnt > 0
+        for k in range(3):
+            acc = np.bincount(idx, weights=np.concatenate([c[:, k], -c[:, k]]), minlength=n)
+            x[hit, k] += acc[hit] / cnt[hit]
+    return x
 
 
 def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -493,4 +558,4 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
 
 
 __all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
-           "edge_stretch", "load_cloth_engine", "simulate_frame", "vertex_masses"]
+           "edge_stretch", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
