@@ -148,7 +148,7 @@ def test_strain_limiting_keeps_the_shirt_from_stretching_with_the_skin(rig, coar
             top.append(st.stretch_max)
             assert st.inside_frac <= 0.01
         worst[limit] = max(top)
-    assert worst[0.1] < 0.15 < worst[None] and worst[0.1] < 0.6 * worst[None], worst  # measured 0.11 vs 0.30
+    assert worst[0.1] < 0.105 and worst[None] > 0.2, worst  # measured: 0.100 (the cap) vs 0.300
 
 
 @pytest.mark.body

@@ -61,11 +61,11 @@ class SimParams(TaskParams):
     sag_band: float = Field(default=0.008, gt=0, description="height of the bands the top-down pass works through [m]")
     strain_limit: float | None = Field(default=0.1, ge=0, description=(
         "isotropic strain limiting (Provot 1995, as production cloth solvers do): after each solver step every edge "
-        "stretched beyond this fraction of its rest length is pulled back, in Jacobi passes interleaved with the push "
+        "stretched beyond this fraction of its rest length is pulled back, in Gauss-Seidel sweeps interleaved with the push "
         "out of the body. The skinned body's own surface stretches by up to 270 % under a raised arm, and the cloth "
         "pressed onto it by the contacts follows it unless it is held (None: off)"))
-    strain_iterations: int = Field(default=8, ge=1, le=200, description="Jacobi passes of the strain limiter per round")
-    strain_rounds: int = Field(default=2, ge=1, le=20, description="rounds of (strain limiting, push out of the body) per solver step")
+    strain_iterations: int = Field(default=32, ge=1, le=1000, description="Gauss-Seidel sweeps of the strain limiter per round")
+    strain_rounds: int = Field(default=4, ge=1, le=20, description="rounds of (strain limiting, push out of the body) per solver step")
     tether_radius: float = Field(default=0.08, ge=0, description=(
         "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
@@ -190,8 +190,7 @@ class _Sim:
         self.strain = params.strain_limit
         self.strain_iterations = params.strain_iterations
         self.strain_rounds = params.strain_rounds if params.strain_limit is not None else 1
-        self.edges = self.dir_edges[: len(e)]
-        self.edge_cap = rl[: len(e)] * (1.0 + (params.strain_limit or 0.0))
+        self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
         """Directional strain limiting against gravity's sag: vertices taken from the highest
@@ -233,7 +232,7 @@ class _Sim:
         """`limit_strain` over the garment's edges at (1 + strain_limit) x rest (off: x itself)."""
         if self.strain is None:
             return x
-        return limit_strain(x, self.edges, self.edge_cap, self.strain_iterations)
+        return self.limiter(x, self.strain_iterations)
 
     def push_out(self, x: np.ndarray, v: np.ndarray, vel: np.ndarray) -> None:
         """Garment vertices inside the body (pinched in an armpit, or pulled in by the strain
@@ -362,36 +361,82 @@ def load_cloth_engine(config: EngineConfig) -> ClothEngine:
     return ClothEngine(config)
 
 
-def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: int) -> np.ndarray:
-    """Isotropic strain limiting (Provot 1995): every edge longer than its cap shortened towards
-    it, both ends moved by half the excess along the edge, in `iterations` Jacobi passes (a vertex
-    takes the mean of its edges' corrections, so a pass is independent of edge order).
+_STRAIN_KERNEL = None
 
-    x (N, 3) float64 [m] positions; edges (E, 2) int vertex pairs; cap (E,) float64 [m] the
-    longest each edge may be. Returns new positions; edges within their caps are not touched
-    (a garment with none over comes back bit for bit)."""
-    x = np.array(x, np.float64)
-    edges = np.asarray(edges, np.int64)
-    cap = np.asarray(cap, np.float64)
-    if edges.ndim != 2 or edges.shape[1] != 2 or cap.shape != (len(edges),):
-        raise InputError(f"limit_strain: needs (E, 2) edges and (E,) caps, got {edges.shape} and {cap.shape}")
-    a, b = edges[:, 0], edges[:, 1]
-    n = len(x)
-    for _ in range(iterations):
-        d = x[b] - x[a]
-        L = np.sqrt(np.einsum("ij,ij->i", d, d))
-        over = np.flatnonzero(L > cap)
-        if not len(over):
-            break
-        ia, ib = a[over], b[over]
-        c = d[over] * (0.5 * (L[over] - cap[over]) / L[over])[:, None]
-        idx = np.concatenate([ia, ib])
-        cnt = np.bincount(idx, minlength=n)
-        hit = cnt > 0
-        for k in range(3):
-            acc = np.bincount(idx, weights=np.concatenate([c[:, k], -c[:, k]]), minlength=n)
-            x[hit, k] += acc[hit] / cnt[hit]
-    return x
+
+def _strain_kernel():
+    global _STRAIN_KERNEL
+    if _STRAIN_KERNEL is None:
+        import warp as wp
+
+        quiet_warp()
+
+        @wp.kernel
+        def sweep(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
+                  cap: wp.array(dtype=float), iterations: int):
+            # one thread: Gauss-Seidel sweeps over the edges in their order (the CPU runs it
+            # serially), until a sweep finds no edge more than 0.01 % over its cap
+            for _it in range(iterations):
+                moved = int(0)
+                for i in range(a.shape[0]):
+                    ia = a[i]
+                    ib = b[i]
+                    d = x[ib] - x[ia]
+                    L = wp.length(d)
+                    if L > cap[i] * 1.0001:
+                        c = d * (0.5 * (L - cap[i]) / L)
+                        x[ia] = x[ia] + c
+                        x[ib] = x[ib] - c
+                        moved = moved + 1
+                if moved == 0:
+                    break
+
+        _STRAIN_KERNEL = sweep
+    return _STRAIN_KERNEL
+
+
+class StrainLimiter:
+    """Isotropic strain limiting (Provot 1995) on a fixed set of edges: every edge longer than
+    its cap shortened to it, both ends moved by half the excess along the edge, in Gauss-Seidel
+    sweeps over the edges in a fixed order (one warp kernel thread on the CPU: ~2x the
+    convergence of Jacobi passes and ~10x faster than numpy; deterministic).
+
+    edges (E, 2) int vertex pairs; cap (E,) [m] the longest each edge may be."""
+
+    def __init__(self, edges: np.ndarray, cap: np.ndarray) -> None:
+        import warp as wp
+
+        edges = np.asarray(edges)
+        cap = np.asarray(cap, np.float64)
+        if edges.ndim != 2 or edges.shape[1] != 2 or cap.shape != (len(edges),):
+            raise InputError(f"limit_strain: needs (E, 2) edges and (E,) caps, got {edges.shape} and {cap.shape}")
+        self.n_edges = len(edges)
+        self.cap64 = cap
+        self.edges = edges.astype(np.int64)
+        self._a = wp.array(edges[:, 0].astype(np.int32), dtype=wp.int32, device="cpu")
+        self._b = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device="cpu")
+        self._cap = wp.array(cap.astype(np.float32), dtype=float, device="cpu")
+
+    def __call__(self, x: np.ndarray, iterations: int) -> np.ndarray:
+        """x (N, 3) [m] -> new positions (N, 3) float64 (worked in float32, like the solver); a
+        garment with no edge over its cap comes back unchanged."""
+        import warp as wp
+
+        x = np.asarray(x, np.float64)
+        if self.n_edges == 0 or iterations < 1:
+            return x.copy()
+        d = x[self.edges[:, 1]] - x[self.edges[:, 0]]
+        if not (np.sqrt(np.einsum("ij,ij->i", d, d)) > self.cap64 * 1.0001).any():
+            return x.copy()
+        wx = wp.array(x.astype(np.float32), dtype=wp.vec3, device="cpu")
+        wp.launch(_strain_kernel(), dim=1, inputs=[wx, self._a, self._b, self._cap, int(iterations)], device="cpu")
+        return wx.numpy().astype(np.float64)
+
+
+def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: int) -> np.ndarray:
+    """`StrainLimiter(edges, cap)(x, iterations)`: x (N, 3) [m] positions, edges (E, 2), cap (E,)
+    [m]; returns the new positions (N, 3) float64."""
+    return StrainLimiter(edges, cap)(x, iterations)
 
 
 def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -558,4 +603,4 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
 
 
 __all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
-           "edge_stretch", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
+           "StrainLimiter", "edge_stretch", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
