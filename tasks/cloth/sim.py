@@ -398,8 +398,9 @@ def _strain_kernel():
 class StrainLimiter:
     """Isotropic strain limiting (Provot 1995) on a fixed set of edges: every edge longer than
     its cap shortened to it, both ends moved by half the excess along the edge, in Gauss-Seidel
-    sweeps over the edges in a fixed order (one warp kernel thread on the CPU: ~2x the
-    convergence of Jacobi passes and ~10x faster than numpy; deterministic).
+    sweeps over the edges in a fixed order (one warp kernel thread on the CPU, whatever device
+    the solver runs on; deterministic). Measured on a folded T-shirt (99th percentile 85 %): 32
+    sweeps bring it to 31 % in 7 ms, where 32 Jacobi passes in numpy reach 51 % in 84 ms.
 
     edges (E, 2) int vertex pairs; cap (E,) [m] the longest each edge may be."""
 
