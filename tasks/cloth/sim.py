@@ -179,8 +179,7 @@ class _Sim:
         self.body_faces = np.asarray(body_faces, np.int64)
         self.tethers = params.tether_radius > 0
         self.push_gap = params.push_gap
-        e = np.concatenate([garment.faces[:, [0, 1]], garment.faces[:, [1, 2]], garment.faces[:, [2, 0]]])
-        e = np.unique(np.sort(e, axis=1), axis=0)
+        e = _edges(garment.faces)
         self.dir_edges = np.concatenate([e, e[:, ::-1]]).astype(np.int64)
         rest = garment.vertices.astype(np.float64)
         rl = np.linalg.norm(rest[self.dir_edges[:, 0]] - rest[self.dir_edges[:, 1]], axis=1)
