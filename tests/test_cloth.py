@@ -194,6 +194,100 @@ def test_strain_limiting_pulls_overstretched_edges_back_and_leaves_the_rest_alon
         limit_strain(x, e, cap[:3], 4)
 
 
+def test_strain_limiting_with_skin_planes_holds_both_and_skipping_settled_edges_changes_nothing():
+    """Each sweep is followed by pushing the near vertices out of their skin plane; edges whose
+    ends did not move are skipped, which must give what plain Gauss-Seidel sweeps give."""
+    from tasks.cloth.sim import StrainLimiter, _edges
+
+    g = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0), indexing="ij"), -1).reshape(-1, 2) * 0.01
+    rest = np.column_stack([g, np.zeros(len(g))])
+    faces = np.array([[i * 6 + j, i * 6 + j + 1, (i + 1) * 6 + j] for i in range(5) for j in range(5)]
+                     + [[i * 6 + j + 1, (i + 1) * 6 + j + 1, (i + 1) * 6 + j] for i in range(5) for j in range(5)])
+    e = _edges(faces)
+    cap = 1.1 * np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    rng = np.random.default_rng(3)
+    x = rest * [1.4, 1.2, 1.0] + rng.normal(0.0, 0.002, rest.shape)
+    x[:, 2] -= 0.004 * (g[:, 0] > 0.025)  # half of it pressed 4 mm into the skin (the plane z = 0)
+    lim = StrainLimiter(e, cap)
+
+    # plain Gauss-Seidel in float32, every edge every sweep, for reference
+    ref = x.astype(np.float32)
+    for _ in range(7):
+        for (a, b), c in zip(e, cap.astype(np.float32)):
+            d = ref[b] - ref[a]
+            L = np.float32(np.sqrt(np.float32(d @ d)))
+            if L > c * np.float32(1.0001):
+                k = d * (np.float32(0.5) * (L - c) / L)
+                ref[a] += k
+                ref[b] -= k
+    got = lim(x, 7)
+    assert got.sweeps == 7 and np.allclose(got.positions, ref, atol=1e-6) and not got.pushed.any()
+
+    near = np.arange(len(x))
+    up = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    held = lim(x, 2000, near, np.zeros((len(x), 3)), up, gap=0.002)
+    y = held.positions
+    L = np.linalg.norm(y[e[:, 0]] - y[e[:, 1]], axis=1)
+    assert held.sweeps < 2000 and (L <= cap * 1.0002).all() and (y[:, 2] >= -1e-7).all()
+    # what the planes did is only along their normal, and only to the vertices they caught
+    assert np.allclose(held.pushed[:, :2], 0.0) and (held.pushed[:, 2] > 0).sum() >= (x[:, 2] < 0).sum() // 2
+    # a vertex the planes do not cover is free to stay where the edges leave it
+    assert lim(x, 2000).positions[:, 2].min() < -0.001
+    with pytest.raises(InputError, match=r"vertex indices below 36 with \(K, 3\) plane points"):
+        lim(x, 4, near, np.zeros((3, 3)), up)
+
+
+def test_the_sag_limiter_lifts_a_hanging_strip_from_the_top_down():
+    """A hanging strip whose rows sag further the lower they hang (VBD's bias) comes back to
+    much closer to its caps in one top-down pass; the top row stays; the same as the band-by-band
+    numpy pass it replaced."""
+    from tasks.cloth.sim import _edges, hold_up
+
+    w, h = 5, 12
+    g = np.stack(np.meshgrid(np.arange(w) * 0.01, -np.arange(h) * 0.01, indexing="xy"), -1).reshape(-1, 2)
+    rest = np.column_stack([g[:, 0], np.zeros(len(g)), g[:, 1]])  # in the x-z plane, row 0 on top
+    faces = np.array([[r * w + c, r * w + c + 1, (r + 1) * w + c] for r in range(h - 1) for c in range(w - 1)]
+                     + [[r * w + c + 1, (r + 1) * w + c + 1, (r + 1) * w + c] for r in range(h - 1) for c in range(w - 1)])
+    e = _edges(faces)
+    d = np.concatenate([e, e[:, ::-1]])
+    cap = 1.02 * np.linalg.norm(rest[d[:, 0]] - rest[d[:, 1]], axis=1)
+    row = np.repeat(np.arange(h), w)
+    x = rest.copy()
+    x[:, 2] -= 0.0008 * row * (row + 1) / 2  # row r hangs 0.8 mm x (1 + ... + r) low
+    y = hold_up(x, d, cap, band_height=0.008)
+
+    vertical = (np.abs(rest[e[:, 0], 0] - rest[e[:, 1], 0]) < 1e-9)
+    L = lambda p: np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)  # noqa: E731
+    L0 = L(rest)
+    assert (L(x)[vertical] / L0[vertical]).max() > 1.8
+    assert (L(y)[vertical] / L0[vertical]).max() < 1.2
+    sag = lambda p: rest[-w:, 2] - p[-w:, 2]  # noqa: E731  (the bottom row, measured: 5.3 cm -> 0.2-1.3 cm)
+    assert (sag(y) < 0.3 * sag(x)).all() and (sag(y) > 0).all()
+    assert np.allclose(y[:w], x[:w], rtol=0, atol=1e-8)  # the top row holds the rest up (float32 round trip)
+
+    # the band-by-band numpy pass, for reference
+    ref = x.copy()
+    band = np.floor((ref[:, 2].max() - ref[:, 2]) / 0.008).astype(np.int64)
+    a, b = d[:, 0], d[:, 1]
+    up = band[b] < band[a]
+    a, b, c = a[up], b[up], cap[up]
+    o = np.argsort(band[a], kind="stable")
+    a, b, c = a[o], b[o], c[o]
+    for k in np.unique(band[a]):
+        s = band[a] == k
+        dd = ref[b[s]] - ref[a[s]]
+        LL = np.linalg.norm(dd, axis=1)
+        over = (LL > c[s]) & (dd[:, 2] > 0.5 * LL)
+        acc, cnt = np.zeros_like(ref), np.zeros(len(ref))
+        np.add.at(acc, a[s][over], dd[over] * ((LL[over] - c[s][over]) / LL[over])[:, None])
+        np.add.at(cnt, a[s][over], 1.0)
+        m = cnt > 0
+        ref[m] += acc[m] / cnt[m, None]
+    assert np.abs(y - ref).max() < 1e-5
+    with pytest.raises(InputError, match=r"hold_up: needs .* got \(60, 3\), \(.*, 2\) and \(4,\)"):
+        hold_up(x, d, cap[:4], 0.008)
+
+
 def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():
     from tasks.cloth.garment import Garment
     from tasks.cloth.sim import SimParams, SimulationExploded, assess

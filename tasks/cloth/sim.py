@@ -6,8 +6,8 @@ collision pipeline then finds cloth-body contacts, with friction against the mes
 surface velocity, so the cloth is carried along instead of slipping. This is the mechanism
 newton supports for a deforming collider; kinematic body particles barely drag the cloth.
 
-After every solver step the cloth is strain-limited (Provot's isotropic limiter, interleaved
-with the push out of the body): the skinned body's surface stretches by up to 270 % under a
+After every solver step the cloth is strain-limited (Provot's isotropic limiter, each sweep
+followed by the push out of the body): the skinned body's surface stretches by up to 270 % under a
 raised arm, and VBD's few iterations let the cloth pressed onto it follow (single edges of a
 T-shirt reached 1,000 %); production cloth solvers cap strain the same way.
 
@@ -47,11 +47,16 @@ class SimParams(TaskParams):
 
     frame: int = Field(default=0, description="the frame this node simulates (bookkeeping; in the key)")
     fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate [1/s]")
-    substeps: int = Field(default=10, ge=1, le=1000, description="solver steps per frame at least (5 let a tube slide off the body)")
-    max_substep_s: float = Field(default=0.004, gt=0, description=(
+    substeps: int = Field(default=8, ge=1, le=1000, description=(
+        "solver steps per frame at least (5 let a tube slide off the body; on the fitted yoga 8 instead of 10, with the "
+        "strain limiter, cost the T-shirt little: the highest 99th percentile of edge stretch 12.4 % instead of 11.9 %)"))
+    max_substep_s: float = Field(default=0.005, gt=0, description=(
         "no solver step is longer than this [s]: footage below 25 fps gets more substeps per frame (at 2.5 fps a "
         "T-shirt tore with 10)"))
-    iterations: int = Field(default=8, ge=1, le=100, description="VBD iterations per substep (each ~13 ms for 5,700 vertices on one core; 6 let the drape into a pose with the arms down tear the armpits)")
+    iterations: int = Field(default=4, ge=1, le=100, description=(
+        "VBD iterations per substep (each ~15 ms for 4,100 vertices on one core). Before strain limiting 6 let the drape into "
+        "a pose with the arms down tear the armpits; with it, on the fitted yoga, 4 instead of 8 halved the solver's time "
+        "and, with 256 limiter sweeps, lowered the worst edge of the T-shirt over the sequence from 105 % to 81 %"))
     contact_ke: float = Field(default=1.0e5, gt=0, description="cloth-body contact stiffness [N/m]")
     contact_kd: float = Field(default=1.0e-2, ge=0, description="cloth-body contact damping")
     contact_margin: float = Field(default=0.01, gt=0, description="contacts are gathered this far from the body [m]")
@@ -61,11 +66,14 @@ class SimParams(TaskParams):
     sag_band: float = Field(default=0.008, gt=0, description="height of the bands the top-down pass works through [m]")
     strain_limit: float | None = Field(default=0.1, ge=0, description=(
         "isotropic strain limiting (Provot 1995, as production cloth solvers do): after each solver step every edge "
-        "stretched beyond this fraction of its rest length is pulled back, in Gauss-Seidel sweeps interleaved with the push "
-        "out of the body. The skinned body's own surface stretches by up to 270 % under a raised arm, and the cloth "
+        "stretched beyond this fraction of its rest length is pulled back, in Gauss-Seidel sweeps each followed by the "
+        "push out of the body. The skinned body's own surface stretches by up to 270 % under a raised arm, and the cloth "
         "pressed onto it by the contacts follows it unless it is held (None: off)"))
-    strain_iterations: int = Field(default=32, ge=1, le=1000, description="Gauss-Seidel sweeps of the strain limiter per round")
-    strain_rounds: int = Field(default=4, ge=1, le=20, description="rounds of (strain limiting, push out of the body) per solver step")
+    strain_iterations: int = Field(default=256, ge=1, le=10000, description=(
+        "Gauss-Seidel sweeps of the strain limiter per solver step at most (it stops once a sweep moves nothing, which "
+        "in a crease it never does). On the fitted yoga T-shirt 256 instead of 128 lowered the highest 99th percentile of "
+        "edge stretch from 13.5 % to 11.9 % and the frames with an edge over 15 % from 139 to 129; 64 let single edges "
+        "in the forward fold reach 7x their rest length"))
     tether_radius: float = Field(default=0.08, ge=0, description=(
         "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
@@ -188,7 +196,7 @@ class _Sim:
         self.dir_cap = rl * (1.0 + (params.sag_limit or 0.0))
         self.strain = params.strain_limit
         self.strain_iterations = params.strain_iterations
-        self.strain_rounds = params.strain_rounds if params.strain_limit is not None else 1
+        self.last_sweeps = 0  # the limiter's sweeps in the last solver step (diagnostics)
         self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
@@ -199,39 +207,31 @@ class _Sim:
         its length; one such top-down pass removes it, as follow-the-leader does for hair."""
         if self.sag_limit is None:
             return x
-        x = x.copy()
-        z = x[:, 2]
-        band = np.floor((z.max() - z) / self.sag_band).astype(np.int64)
-        a, b = self.dir_edges[:, 0], self.dir_edges[:, 1]
-        up = band[b] < band[a]  # b lies in a higher band than a
-        a, b, cap = a[up], b[up], self.dir_cap[up]
-        order = np.argsort(band[a], kind="stable")
-        a, b, cap = a[order], b[order], cap[order]
-        ba = band[a]
-        starts = np.flatnonzero(np.r_[True, ba[1:] != ba[:-1]])
-        ends = np.r_[starts[1:], len(a)]
-        for s0, s1 in zip(starts, ends):
-            ia, ib, c = a[s0:s1], b[s0:s1], cap[s0:s1]
-            d = x[ib] - x[ia]
-            L = np.linalg.norm(d, axis=1)
-            over = (L > c) & (d[:, 2] > 0.5 * L)  # stretched and mostly vertical: sag
-            if not over.any():
-                continue
-            ia, d, L, c = ia[over], d[over], L[over], c[over]
-            corr = d * ((L - c) / L)[:, None]
-            acc = np.zeros((len(x), 3))
-            cnt = np.zeros(len(x))
-            np.add.at(acc, ia, corr)
-            np.add.at(cnt, ia, 1.0)
-            m = cnt > 0
-            x[m] += acc[m] / cnt[m, None]
-        return x
+        return hold_up(x, self.dir_edges, self.dir_cap, self.sag_band)
 
-    def limit_strain(self, x: np.ndarray) -> np.ndarray:
-        """`limit_strain` over the garment's edges at (1 + strain_limit) x rest (off: x itself)."""
+    def limit_strain(self, x: np.ndarray, v: np.ndarray, vel: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Strain limiting at (1 + strain_limit) x rest, with the vertices within 5 cm of the body
+        held outside the skin's tangent plane under them (`push_gap` out once pushed): x, v (N, 3)
+        positions [m] and velocities [m/s] after the solver step, vel (V, 3) the skin's velocity;
+        returns the new (positions, velocities). The limiter's own displacements become velocity
+        (over `dt` [s]); the pushes do not, they only remove the velocity into the skin."""
         if self.strain is None:
-            return x
-        return self.limiter(x, self.strain_iterations)
+            return x, v
+        if self.push_gap is None:
+            lim = self.limiter(x, self.strain_iterations)
+            self.last_sweeps = lim.sweeps
+            return lim.positions, v + (lim.positions - x) / dt
+        c = query_mesh(self.wmesh, x, radius=0.05)
+        near = np.flatnonzero(c.face >= 0)
+        lim = self.limiter(x, self.strain_iterations, near, c.point[near], c.normal[near], self.push_gap)
+        self.last_sweeps = lim.sweeps
+        v = v + (lim.positions - x - lim.pushed) / dt
+        m = np.flatnonzero((lim.pushed != 0).any(axis=1))
+        if len(m):
+            nrm = c.normal[m]
+            vn = np.einsum("ij,ij->i", v[m] - vel[self.body_faces[c.face[m], 0]], nrm)
+            v[m] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
+        return lim.positions, v
 
     def push_out(self, x: np.ndarray, v: np.ndarray, vel: np.ndarray) -> None:
         """Garment vertices inside the body (pinched in an armpit, or pulled in by the strain
@@ -285,8 +285,8 @@ class _Sim:
         """Simulate `duration` [s] in `substeps` steps while the body goes from body0 to body1
         (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and its fastest
         vertex's speed at the end [m/s]. After every solver step: the top-down sag limiter, the
-        motion constraints, then rounds of strain limiting and putting vertices left inside the
-        body back on the skin."""
+        motion constraints, strain limiting against the skin's tangent planes, then vertices
+        still inside the body put back on the skin."""
         import warp as wp
 
         self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
@@ -311,12 +311,9 @@ class _Sim:
             q2 = self.hold_up(q)
             q2 = self.tether(q2, anc0 + float(a) * (anc1 - anc0)) if self.tethers else q2
             qd = (qd + (q2 - q) / dt) * max(0.0, 1.0 - damping * dt)
-            for _r in range(self.strain_rounds):  # strain limiting and the push out of the body, interleaved
-                q3 = self.limit_strain(q2)
-                qd += (q3 - q2) / dt
-                q2 = q3
-                if self.push_gap is not None:
-                    self.push_out(q2, qd, vel)
+            q2, qd = self.limit_strain(q2, qd, vel, dt)
+            if self.push_gap is not None:  # what is still inside goes out (only after the last substep
+                self.push_out(q2, qd, vel)  # let a T-shirt edge reach 4x its rest length in the fold)
             self.s0.particle_q.assign(q2.astype(np.float32))
             self.s0.particle_qd.assign(qd.astype(np.float32))
         xo = self.s0.particle_q.numpy().astype(np.float32)
@@ -344,7 +341,7 @@ class ClothEngine:
         for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(garment.material.model_dump_json().encode())
-        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations", "strain_rounds"}).encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations"}).encode())
         key = h.hexdigest()
         if key not in self._sims:
             if len(self._sims) >= 2:  # a worker seldom alternates between more garments
@@ -360,6 +357,71 @@ def load_cloth_engine(config: EngineConfig) -> ClothEngine:
     return ClothEngine(config)
 
 
+_SAG_KERNEL = None
+
+
+def _sag_kernel():
+    global _SAG_KERNEL
+    if _SAG_KERNEL is None:
+        import warp as wp
+
+        quiet_warp()
+
+        @wp.kernel
+        def top_down(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
+                     cap: wp.array(dtype=float), starts: wp.array(dtype=wp.int32), acc: wp.array(dtype=wp.vec3),
+                     cnt: wp.array(dtype=wp.int32)):
+            # one thread: band after band from the top; within a band (the edges from its
+            # vertices a up to higher vertices b) the corrections are averaged per vertex
+            for seg in range(starts.shape[0] - 1):
+                for i in range(starts[seg], starts[seg + 1]):
+                    d = x[b[i]] - x[a[i]]
+                    L = wp.length(d)
+                    if L > cap[i] and d[2] > 0.5 * L:  # stretched and mostly vertical: sag
+                        acc[a[i]] = acc[a[i]] + d * ((L - cap[i]) / L)
+                        cnt[a[i]] = cnt[a[i]] + 1
+                for i in range(starts[seg], starts[seg + 1]):
+                    k = a[i]
+                    if cnt[k] > 0:
+                        x[k] = x[k] + acc[k] / float(cnt[k])
+                        acc[k] = wp.vec3(0.0)
+                        cnt[k] = 0
+
+        _SAG_KERNEL = top_down
+    return _SAG_KERNEL
+
+
+def hold_up(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, band_height: float) -> np.ndarray:
+    """The top-down sag limiter (`_Sim.hold_up`): x (N, 3) [m] positions (z up); edges (E, 2)
+    directed vertex pairs (both directions of every edge); cap (E,) [m] the longest each may be
+    while hanging; band_height [m]. Vertices are taken in bands of `band_height` from the
+    highest down; each is moved by the mean correction of its edges up to a higher band that
+    are stretched beyond their cap and mostly vertical. Returns new positions (N, 3) float64
+    (worked in float32 in a one-thread warp kernel, like the solver)."""
+    import warp as wp
+
+    x = np.asarray(x, np.float64)
+    edges = np.asarray(edges, np.int64)
+    if edges.ndim != 2 or edges.shape[1] != 2 or np.shape(cap) != (len(edges),) or x.ndim != 2 or x.shape[1] != 3:
+        raise InputError(f"hold_up: needs (N, 3) positions, (E, 2) edges and (E,) caps, got {x.shape}, {edges.shape} and {np.shape(cap)}")
+    z = x[:, 2]
+    band = np.floor((z.max() - z) / band_height).astype(np.int64)
+    a, b = edges[:, 0], edges[:, 1]
+    up = band[b] < band[a]  # b lies in a higher band than a
+    a, b, c = a[up], b[up], np.asarray(cap, np.float64)[up]
+    order = np.argsort(band[a], kind="stable")
+    a, b, c = a[order], b[order], c[order]
+    ba = band[a]
+    starts = np.r_[np.flatnonzero(np.r_[True, ba[1:] != ba[:-1]]), len(a)] if len(a) else np.zeros(1, np.int64)
+    dev = "cpu"
+    wx = wp.array(x.astype(np.float32), dtype=wp.vec3, device=dev)
+    wp.launch(_sag_kernel(), dim=1, device=dev, inputs=[
+        wx, wp.array(a.astype(np.int32), dtype=wp.int32, device=dev), wp.array(b.astype(np.int32), dtype=wp.int32, device=dev),
+        wp.array(c.astype(np.float32), dtype=float, device=dev), wp.array(starts.astype(np.int32), dtype=wp.int32, device=dev),
+        wp.zeros(len(x), dtype=wp.vec3, device=dev), wp.zeros(len(x), dtype=wp.int32, device=dev)])
+    return wx.numpy().astype(np.float64)
+
+
 _STRAIN_KERNEL = None
 
 
@@ -372,34 +434,71 @@ def _strain_kernel():
 
         @wp.kernel
         def sweep(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
-                  cap: wp.array(dtype=float), iterations: int):
-            # one thread: Gauss-Seidel sweeps over the edges in their order (the CPU runs it
-            # serially), until a sweep finds no edge more than 0.01 % over its cap
-            for _it in range(iterations):
+                  cap: wp.array(dtype=float), iterations: int, near: wp.array(dtype=wp.int32),
+                  plane_p: wp.array(dtype=wp.vec3), plane_n: wp.array(dtype=wp.vec3), gap: float,
+                  pushed: wp.array(dtype=wp.vec3), stamp: wp.array(dtype=wp.int32), sweeps: wp.array(dtype=wp.int32)):
+            # one thread (the CPU runs it serially): Gauss-Seidel sweeps over the edges in their
+            # order, each followed by the projection of the `near` vertices out of their skin
+            # plane, until a sweep moves nothing. stamp[v] is the last sweep that moved v: an edge
+            # neither of whose ends moved since it was last checked is still within its cap and is
+            # skipped, which gives the same result as checking it at a fraction of the cost.
+            done = int(0)
+            for it in range(1, iterations + 1):
                 moved = int(0)
                 for i in range(a.shape[0]):
                     ia = a[i]
                     ib = b[i]
-                    d = x[ib] - x[ia]
-                    L = wp.length(d)
-                    if L > cap[i] * 1.0001:
-                        c = d * (0.5 * (L - cap[i]) / L)
-                        x[ia] = x[ia] + c
-                        x[ib] = x[ib] - c
-                        moved = moved + 1
+                    if stamp[ia] >= it - 1 or stamp[ib] >= it - 1:
+                        d = x[ib] - x[ia]
+                        L = wp.length(d)
+                        if L > cap[i] * 1.0001:
+                            c = d * (0.5 * (L - cap[i]) / L)
+                            x[ia] = x[ia] + c
+                            x[ib] = x[ib] - c
+                            stamp[ia] = it
+                            stamp[ib] = it
+                            moved = moved + 1
+                for j in range(near.shape[0]):
+                    k = near[j]
+                    if stamp[k] >= it - 1:
+                        s = wp.dot(x[k] - plane_p[j], plane_n[j])
+                        if s < 0.0:
+                            c = plane_n[j] * (gap - s)
+                            x[k] = x[k] + c
+                            pushed[k] = pushed[k] + c
+                            stamp[k] = it
+                            moved = moved + 1
+                done = it
                 if moved == 0:
                     break
+            sweeps[0] = done
 
         _STRAIN_KERNEL = sweep
     return _STRAIN_KERNEL
+
+
+@dataclass(frozen=True)
+class Limited:
+    """What `StrainLimiter` did: positions (N, 3) float64 [m]; pushed (N, 3) float64 [m], the
+    part of each vertex's displacement that came from the skin planes (not a motion of the
+    cloth: it carries no velocity); sweeps, how many it took (the limit when it did not settle)."""
+
+    positions: np.ndarray
+    pushed: np.ndarray
+    sweeps: int
 
 
 class StrainLimiter:
     """Isotropic strain limiting (Provot 1995) on a fixed set of edges: every edge longer than
     its cap shortened to it, both ends moved by half the excess along the edge, in Gauss-Seidel
     sweeps over the edges in a fixed order (one warp kernel thread on the CPU, whatever device
-    the solver runs on; deterministic). Measured on a folded T-shirt (99th percentile 85 %): 32
-    sweeps bring it to 31 % in 7 ms, where 32 Jacobi passes in numpy reach 51 % in 84 ms.
+    the solver runs on; deterministic). Optionally each sweep is followed by pushing vertices
+    near the body back out of the skin's tangent plane under them: in a crease the two fight, and
+    settling them together in one loop (rather than in alternating rounds) is what holds the
+    cloth. Edges whose ends did not move since they were last checked are skipped.
+
+    Measured on a folded T-shirt (99th percentile 85 %): 32 sweeps bring it to 31 % in 7 ms,
+    where 32 Jacobi passes in numpy reach 51 % in 84 ms.
 
     edges (E, 2) int vertex pairs; cap (E,) [m] the longest each edge may be."""
 
@@ -417,26 +516,47 @@ class StrainLimiter:
         self._b = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device="cpu")
         self._cap = wp.array(cap.astype(np.float32), dtype=float, device="cpu")
 
-    def __call__(self, x: np.ndarray, iterations: int) -> np.ndarray:
-        """x (N, 3) [m] -> new positions (N, 3) float64 (worked in float32, like the solver); a
-        garment with no edge over its cap comes back unchanged."""
+    def __call__(self, x: np.ndarray, iterations: int, near: np.ndarray | None = None, point: np.ndarray | None = None,
+                 normal: np.ndarray | None = None, gap: float = 0.0) -> Limited:
+        """x (N, 3) [m] -> `Limited` (worked in float32, like the solver). near (K,) int: the
+        vertices held outside the planes through point (K, 3) [m] with unit normal (K, 3), at
+        `gap` [m] once pushed; None: no planes. A garment with no edge over its cap and no
+        vertex behind its plane comes back unchanged."""
         import warp as wp
 
         x = np.asarray(x, np.float64)
-        if self.n_edges == 0 or iterations < 1:
-            return x.copy()
+        n = len(x)
+        near = np.zeros(0, np.int64) if near is None else np.asarray(near, np.int64)
+        k = len(near)
+        point = np.zeros((0, 3)) if point is None else np.asarray(point, np.float64)
+        normal = np.zeros((0, 3)) if normal is None else np.asarray(normal, np.float64)
+        if point.shape != (k, 3) or normal.shape != (k, 3) or (k and (near.min() < 0 or near.max() >= n)):
+            raise InputError(f"limit_strain: needs (K,) vertex indices below {n} with (K, 3) plane points and normals, "
+                             f"got {near.shape}, {point.shape}, {normal.shape}")
+        unchanged = Limited(x.copy(), np.zeros_like(x), 0)
+        if iterations < 1:
+            return unchanged
         d = x[self.edges[:, 1]] - x[self.edges[:, 0]]
-        if not (np.sqrt(np.einsum("ij,ij->i", d, d)) > self.cap64 * 1.0001).any():
-            return x.copy()
-        wx = wp.array(x.astype(np.float32), dtype=wp.vec3, device="cpu")
-        wp.launch(_strain_kernel(), dim=1, inputs=[wx, self._a, self._b, self._cap, int(iterations)], device="cpu")
-        return wx.numpy().astype(np.float64)
+        over = self.n_edges and (np.sqrt(np.einsum("ij,ij->i", d, d)) > self.cap64 * 1.0001).any()
+        behind = k and (np.einsum("ij,ij->i", x[near] - point, normal) < 0).any()
+        if not over and not behind:
+            return unchanged
+        dev = "cpu"
+        wx = wp.array(x.astype(np.float32), dtype=wp.vec3, device=dev)
+        pushed = wp.zeros(n, dtype=wp.vec3, device=dev)
+        sweeps = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(_strain_kernel(), dim=1, device=dev, inputs=[
+            wx, self._a, self._b, self._cap, int(iterations), wp.array(near.astype(np.int32), dtype=wp.int32, device=dev),
+            wp.array(point.astype(np.float32), dtype=wp.vec3, device=dev),
+            wp.array(normal.astype(np.float32), dtype=wp.vec3, device=dev), float(gap), pushed,
+            wp.zeros(n, dtype=wp.int32, device=dev), sweeps])
+        return Limited(wx.numpy().astype(np.float64), pushed.numpy().astype(np.float64), int(sweeps.numpy()[0]))
 
 
 def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: int) -> np.ndarray:
-    """`StrainLimiter(edges, cap)(x, iterations)`: x (N, 3) [m] positions, edges (E, 2), cap (E,)
-    [m]; returns the new positions (N, 3) float64."""
-    return StrainLimiter(edges, cap)(x, iterations)
+    """`StrainLimiter(edges, cap)(x, iterations).positions`: x (N, 3) [m] positions, edges (E, 2),
+    cap (E,) [m]; returns the new positions (N, 3) float64."""
+    return StrainLimiter(edges, cap)(x, iterations).positions
 
 
 def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -603,4 +723,4 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
 
 
 __all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
-           "StrainLimiter", "edge_stretch", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
+           "StrainLimiter", "edge_stretch", "hold_up", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
