@@ -441,7 +441,7 @@ def _strain_kernel():
             # order, each followed by the projection of the `near` vertices out of their skin
             # plane, until a sweep moves nothing. stamp[v] is the last sweep that moved v: an edge
             # neither of whose ends moved since it was last checked is still within its cap and is
-            # skipped, which gives the same result as checking it at a fraction of the cost.
+            # skipped, with the same result (it saves little where a crease keeps many moving).
             done = int(0)
             for it in range(1, iterations + 1):
                 moved = int(0)
