@@ -576,7 +576,7 @@ def bench_cloth(frames: int = 10, start: int = 60) -> dict[str, float]:
     from tasks.camera import Camera
     from tasks.cloth.garment import GarmentParams, TruthRigParams, make_garment, truth_rig
     from tasks.cloth.render import GarmentRenderParams, TruthLightParams, render_garment, truth_lights
-    from tasks.cloth.sim import DrapeParams, EngineConfig, PosedBody, SimParams, drape, load_cloth_engine, simulate_frame
+    from tasks.cloth.sim import DrapeParams, EngineConfig, PosedBody, SimParams, drape, edge_stretch, load_cloth_engine, simulate_frame
     from tasks.synth.frame import PoseFrameParams, pose_frame
     from tasks.synth.recipes import plan_sequence, yoga
     from schemas.garment import GarmentSpec
@@ -611,6 +611,10 @@ def bench_cloth(frames: int = 10, start: int = 60) -> dict[str, float]:
             out[f"cloth.sim_s_per_frame.{kind}"] = round(per, 3)
             out[f"cloth.vertices.{kind}"] = int(len(g.vertices))
             out[f"cloth.stretch_p99_max.{kind}"] = round(max(s.stretch_p99 for s in states), 4)
+            # the 99th percentile hides a region torn open: the worst edge and the share over the 15 % bar too
+            out[f"cloth.stretch_max.{kind}"] = round(max(s.stretch_max for s in states), 4)
+            out[f"cloth.over15_frac_max.{kind}"] = round(max(float((edge_stretch(g.vertices, s.positions, g.faces) > 0.15).mean())
+                                                             for s in states), 4)
             out[f"cloth.inside_frac_max.{kind}"] = round(max(s.inside_frac for s in states), 5)
             if kind == "dress":
                 out["cloth.sim_s_per_frame"] = round(per, 3)
