@@ -26,6 +26,7 @@ import hashlib
 import math
 import logging
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -196,7 +197,6 @@ class _Sim:
         self.dir_cap = rl * (1.0 + (params.sag_limit or 0.0))
         self.strain = params.strain_limit
         self.strain_iterations = params.strain_iterations
-        self.last_sweeps = 0  # the limiter's sweeps in the last solver step (diagnostics)
         self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
@@ -219,18 +219,14 @@ class _Sim:
             return x, v
         if self.push_gap is None:
             lim = self.limiter(x, self.strain_iterations)
-            self.last_sweeps = lim.sweeps
             return lim.positions, v + (lim.positions - x) / dt
         c = query_mesh(self.wmesh, x, radius=0.05)
         near = np.flatnonzero(c.face >= 0)
         lim = self.limiter(x, self.strain_iterations, near, c.point[near], c.normal[near], self.push_gap)
-        self.last_sweeps = lim.sweeps
         v = v + (lim.positions - x - lim.pushed) / dt
-        m = np.flatnonzero((lim.pushed != 0).any(axis=1))
-        if len(m):
-            nrm = c.normal[m]
-            vn = np.einsum("ij,ij->i", v[m] - vel[self.body_faces[c.face[m], 0]], nrm)
-            v[m] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
+        pushed = (lim.pushed != 0).any(axis=1)
+        if pushed.any():
+            _no_velocity_into_skin(v, pushed, c.normal[pushed], vel[inside_body(c, pushed, self.body_faces)])
         return lim.positions, v
 
     def push_out(self, x: np.ndarray, v: np.ndarray, vel: np.ndarray) -> None:
@@ -241,8 +237,7 @@ class _Sim:
         if inside.any():
             nrm = c.normal[inside]
             x[inside] = c.point[inside] + self.push_gap * nrm
-            vn = np.einsum("ij,ij->i", v[inside] - vel[inside_body(c, inside, self.body_faces)], nrm)
-            v[inside] -= np.minimum(vn, 0.0)[:, None] * nrm  # no velocity into the skin
+            _no_velocity_into_skin(v, inside, nrm, vel[inside_body(c, inside, self.body_faces)])
 
     def anchors(self, body: np.ndarray) -> np.ndarray:
         """(N, 3) float64: where each garment vertex sits on the body `body` (V, 3) as it sat on
@@ -357,38 +352,33 @@ def load_cloth_engine(config: EngineConfig) -> ClothEngine:
     return ClothEngine(config)
 
 
-_SAG_KERNEL = None
-
-
+@functools.cache
 def _sag_kernel():
-    global _SAG_KERNEL
-    if _SAG_KERNEL is None:
-        import warp as wp
+    import warp as wp
 
-        quiet_warp()
+    quiet_warp()
 
-        @wp.kernel
-        def top_down(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
-                     cap: wp.array(dtype=float), starts: wp.array(dtype=wp.int32), acc: wp.array(dtype=wp.vec3),
-                     cnt: wp.array(dtype=wp.int32)):
-            # one thread: band after band from the top; within a band (the edges from its
-            # vertices a up to higher vertices b) the corrections are averaged per vertex
-            for seg in range(starts.shape[0] - 1):
-                for i in range(starts[seg], starts[seg + 1]):
-                    d = x[b[i]] - x[a[i]]
-                    L = wp.length(d)
-                    if L > cap[i] and d[2] > 0.5 * L:  # stretched and mostly vertical: sag
-                        acc[a[i]] = acc[a[i]] + d * ((L - cap[i]) / L)
-                        cnt[a[i]] = cnt[a[i]] + 1
-                for i in range(starts[seg], starts[seg + 1]):
-                    k = a[i]
-                    if cnt[k] > 0:
-                        x[k] = x[k] + acc[k] / float(cnt[k])
-                        acc[k] = wp.vec3(0.0)
-                        cnt[k] = 0
+    @wp.kernel
+    def top_down(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
+                 cap: wp.array(dtype=float), starts: wp.array(dtype=wp.int32), acc: wp.array(dtype=wp.vec3),
+                 cnt: wp.array(dtype=wp.int32)):
+        # one thread: band after band from the top; within a band (the edges from its
+        # vertices a up to higher vertices b) the corrections are averaged per vertex
+        for seg in range(starts.shape[0] - 1):
+            for i in range(starts[seg], starts[seg + 1]):
+                d = x[b[i]] - x[a[i]]
+                L = wp.length(d)
+                if L > cap[i] and d[2] > 0.5 * L:  # stretched and mostly vertical: sag
+                    acc[a[i]] = acc[a[i]] + d * ((L - cap[i]) / L)
+                    cnt[a[i]] = cnt[a[i]] + 1
+            for i in range(starts[seg], starts[seg + 1]):
+                k = a[i]
+                if cnt[k] > 0:
+                    x[k] = x[k] + acc[k] / float(cnt[k])
+                    acc[k] = wp.vec3(0.0)
+                    cnt[k] = 0
 
-        _SAG_KERNEL = top_down
-    return _SAG_KERNEL
+    return top_down
 
 
 def hold_up(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, band_height: float) -> np.ndarray:
@@ -422,59 +412,54 @@ def hold_up(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, band_height: floa
     return wx.numpy().astype(np.float64)
 
 
-_STRAIN_KERNEL = None
-
-
+@functools.cache
 def _strain_kernel():
-    global _STRAIN_KERNEL
-    if _STRAIN_KERNEL is None:
-        import warp as wp
+    import warp as wp
 
-        quiet_warp()
+    quiet_warp()
 
-        @wp.kernel
-        def sweep(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
-                  cap: wp.array(dtype=float), iterations: int, near: wp.array(dtype=wp.int32),
-                  plane_p: wp.array(dtype=wp.vec3), plane_n: wp.array(dtype=wp.vec3), gap: float,
-                  pushed: wp.array(dtype=wp.vec3), stamp: wp.array(dtype=wp.int32), sweeps: wp.array(dtype=wp.int32)):
-            # one thread (the CPU runs it serially): Gauss-Seidel sweeps over the edges in their
-            # order, each followed by the projection of the `near` vertices out of their skin
-            # plane, until a sweep moves nothing. stamp[v] is the last sweep that moved v: an edge
-            # neither of whose ends moved since it was last checked is still within its cap and is
-            # skipped, with the same result (it saves little where a crease keeps many moving).
-            done = int(0)
-            for it in range(1, iterations + 1):
-                moved = int(0)
-                for i in range(a.shape[0]):
-                    ia = a[i]
-                    ib = b[i]
-                    if stamp[ia] >= it - 1 or stamp[ib] >= it - 1:
-                        d = x[ib] - x[ia]
-                        L = wp.length(d)
-                        if L > cap[i] * 1.0001:
-                            c = d * (0.5 * (L - cap[i]) / L)
-                            x[ia] = x[ia] + c
-                            x[ib] = x[ib] - c
-                            stamp[ia] = it
-                            stamp[ib] = it
-                            moved = moved + 1
-                for j in range(near.shape[0]):
-                    k = near[j]
-                    if stamp[k] >= it - 1:
-                        s = wp.dot(x[k] - plane_p[j], plane_n[j])
-                        if s < 0.0:
-                            c = plane_n[j] * (gap - s)
-                            x[k] = x[k] + c
-                            pushed[k] = pushed[k] + c
-                            stamp[k] = it
-                            moved = moved + 1
-                done = it
-                if moved == 0:
-                    break
-            sweeps[0] = done
+    @wp.kernel
+    def sweep(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.int32),
+              cap: wp.array(dtype=float), iterations: int, near: wp.array(dtype=wp.int32),
+              plane_p: wp.array(dtype=wp.vec3), plane_n: wp.array(dtype=wp.vec3), gap: float,
+              pushed: wp.array(dtype=wp.vec3), stamp: wp.array(dtype=wp.int32), sweeps: wp.array(dtype=wp.int32)):
+        # one thread (the CPU runs it serially): Gauss-Seidel sweeps over the edges in their
+        # order, each followed by the projection of the `near` vertices out of their skin
+        # plane, until a sweep moves nothing. stamp[v] is the last sweep that moved v: an edge
+        # neither of whose ends moved since it was last checked is still within its cap and is
+        # skipped, with the same result (it saves little where a crease keeps many moving).
+        done = int(0)
+        for it in range(1, iterations + 1):
+            moved = int(0)
+            for i in range(a.shape[0]):
+                ia = a[i]
+                ib = b[i]
+                if stamp[ia] >= it - 1 or stamp[ib] >= it - 1:
+                    d = x[ib] - x[ia]
+                    L = wp.length(d)
+                    if L > cap[i] * 1.0001:
+                        c = d * (0.5 * (L - cap[i]) / L)
+                        x[ia] = x[ia] + c
+                        x[ib] = x[ib] - c
+                        stamp[ia] = it
+                        stamp[ib] = it
+                        moved = moved + 1
+            for j in range(near.shape[0]):
+                k = near[j]
+                if stamp[k] >= it - 1:
+                    s = wp.dot(x[k] - plane_p[j], plane_n[j])
+                    if s < 0.0:
+                        c = plane_n[j] * (gap - s)
+                        x[k] = x[k] + c
+                        pushed[k] = pushed[k] + c
+                        stamp[k] = it
+                        moved = moved + 1
+            done = it
+            if moved == 0:
+                break
+        sweeps[0] = done
 
-        _STRAIN_KERNEL = sweep
-    return _STRAIN_KERNEL
+    return sweep
 
 
 @dataclass(frozen=True)
@@ -557,6 +542,13 @@ def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: 
     """`StrainLimiter(edges, cap)(x, iterations).positions`: x (N, 3) [m] positions, edges (E, 2),
     cap (E,) [m]; returns the new positions (N, 3) float64."""
     return StrainLimiter(edges, cap)(x, iterations).positions
+
+
+def _no_velocity_into_skin(v: np.ndarray, sel: np.ndarray, normal: np.ndarray, skin_vel: np.ndarray) -> None:
+    """The velocity of the garment vertices `sel` selects (of v (N, 3) [m/s], in place) into the
+    skin (unit normals (K, 3), moving at skin_vel (K, 3) [m/s]) removed; away from it kept."""
+    vn = np.einsum("ij,ij->i", v[sel] - skin_vel, normal)
+    v[sel] -= np.minimum(vn, 0.0)[:, None] * normal
 
 
 def inside_body(c, inside: np.ndarray, faces: np.ndarray) -> np.ndarray:
