@@ -509,16 +509,19 @@ def bench_body_sequence(name: str, store_root: Path | None) -> dict[str, float]:
 
 def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]:
     """The lighting stage on one core (the process pinned to one CPU, so Embree and OpenCV use
-    one thread), on yoga frames rendered at 1080p from the true body: light.sample_s and
-    light.lights_s per frame, light.frame_s = sampling + one light estimate per albedo round
-    (the default: the thesis' round and one refinement), and light.albedo_s, the clustering of
-    a `sequence_frames`-frame sequence's samples (the rendered frames' samples repeated, each
-    copy with its own sensor noise: the real count and spread of samples)."""
+    one thread), on yoga frames rendered at 1080p from the true body, per frame:
+    light.sample_s (colour sampling), light.system_s (the candidates' light transport, once),
+    light.solve_s (one light solve: NNLS and the shading), and light.frame_s = sampling +
+    system + one solve per albedo round (the thesis' round and LightSpec().refine rounds of
+    least squares). Per sequence: light.albedo_s, the clustering of a `sequence_frames`-frame
+    sequence's samples (the rendered frames' samples repeated, each copy with its own sensor
+    noise: the real count and spread of samples), and light.refine_s, one least-squares
+    albedo round over them."""
     import os
 
     from schemas.sequence import LightSpec
-    from tasks.light.albedo import AlbedoParams, estimate_albedo
-    from tasks.light.illum import LightParams, estimate_lights
+    from tasks.light.albedo import AlbedoParams, RefineParams, estimate_albedo, refine_albedo
+    from tasks.light.illum import LightParams, light_system, solve_frame_lights
     from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
 
     import cv2
@@ -546,20 +549,30 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
         t0 = time.perf_counter()
         albedo = estimate_albedo(many, topo, shots[picked[0]][1], AlbedoParams())
         out["light.albedo_s"] = round(time.perf_counter() - t0, 3)
-        t_light = []
+        t_system, t_solve, shading = [], [], {}
         for f, (shot, surf) in shots.items():
+            p = LightParams(frame=f, floor=True)
             t0 = time.perf_counter()
-            estimate_lights(samples[f], albedo, surf, topo, cam, LightParams(frame=f, floor=True))
-            t_light.append(time.perf_counter() - t0)
+            system = light_system(samples[f], surf, topo, cam, p)
+            t_system.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            shading[f] = solve_frame_lights(system, samples[f], albedo, surf, topo, p)[1]
+            t_solve.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        refine_albedo(many, [shading[picked[k % len(picked)]] for k in range(sequence_frames)], albedo, albedo, topo,
+                      shots[picked[0]][1], RefineParams())
+        out["light.refine_s"] = round(time.perf_counter() - t0, 3)
     finally:
         os.sched_setaffinity(0, affinity)
     rounds = 1 + LightSpec().refine
     out["light.sample_s"] = round(float(np.mean(t_sample)), 3)
-    out["light.lights_s"] = round(float(np.mean(t_light)), 3)
-    out["light.frame_s"] = round(out["light.sample_s"] + rounds * out["light.lights_s"], 3)
+    out["light.system_s"] = round(float(np.mean(t_system)), 3)
+    out["light.solve_s"] = round(float(np.mean(t_solve)), 3)
+    out["light.frame_s"] = round(out["light.sample_s"] + out["light.system_s"] + rounds * out["light.solve_s"], 3)
     out["light.samples_per_frame"] = int(np.mean([s.valid.sum() for s in samples.values()]))
-    print(f"  light: sampling {out['light.sample_s']} s + {rounds} x lights {out['light.lights_s']} s per 1080p frame; "
-          f"albedo of {sequence_frames} frames {out['light.albedo_s']} s", flush=True)
+    print(f"  light: sampling {out['light.sample_s']} s + system {out['light.system_s']} s + {rounds} x solve "
+          f"{out['light.solve_s']} s = {out['light.frame_s']} s per 1080p frame; albedo of {sequence_frames} frames "
+          f"{out['light.albedo_s']} s, a least-squares round {out['light.refine_s']} s", flush=True)
     return out
 
 

@@ -139,9 +139,9 @@ class LightSpec(_Model):
     from the body fit's)."""
 
     geometry: Literal["fitted", "truth"] = "fitted"
-    refine: int = Field(default=3, ge=0, le=6, description=(
-        "rounds of albedo refinement: the samples divided by their shading under the lights just recovered, "
-        "clustered again, the lights re-estimated (0: the thesis' single pass)"))
+    refine: int = Field(default=8, ge=0, le=32, description=(
+        "rounds of alternating least squares after the thesis' statistical albedo: the albedo that best explains "
+        "every frame's samples under the lights just recovered, then the lights again (0: the thesis' single pass)"))
 
 
 class SequenceSpec(_Model):

@@ -8,7 +8,7 @@ import pytest
 
 from schemas.errors import InputError
 from tasks.camera import Camera
-from tasks.light.albedo import AlbedoParams, estimate_albedo, grow_labels
+from tasks.light.albedo import AlbedoParams, RefineParams, estimate_albedo, grow_labels, refine_albedo
 from tasks.light.illum import (
     LightParams,
     Lights,
@@ -16,7 +16,10 @@ from tasks.light.illum import (
     dominant_direction,
     estimate_lights,
     golden_hemisphere,
+    light_system,
+    light_transport,
     smooth_lights,
+    solve_frame_lights,
 )
 from tasks.light.relight import RelightParams, relight_frame, true_dominant
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
@@ -155,16 +158,83 @@ def test_statistical_albedo_recovers_the_two_materials(scene, samples):
     assert np.array_equal(a.rgb, again.rgb) and np.array_equal(a.label, again.label)  # seeded: identical bytes
 
 
-def test_refinement_divides_out_the_shading(scene, samples):
+#: a warm light on the left, a cool one on the right: the sphere's sides take on their colours
+COLOURED = [PointLight(np.array([-2.4, -1.6, 1.8]), np.array([30.0, 16.0, 6.0])),
+            PointLight(np.array([2.4, -1.6, 1.4]), np.array([5.0, 12.0, 26.0]))]
+
+
+@pytest.fixture(scope="module")
+def coloured() -> Scene:
+    return Scene(frames=8, lights=COLOURED)
+
+
+def test_alternating_least_squares_separates_the_albedo_from_coloured_light(coloured):
+    sc = coloured
+    samples = [sc.samples(i) for i in range(len(sc.frames))]
+    a0 = estimate_albedo(samples, sc.topology, sc.bodies[0], AlbedoParams())
+    rounds, residuals = _rounds(sc, samples, 8, trace=True)
+    a = rounds[-1]
+    e0, e = _albedo_errors(a0, sc.albedo), _albedo_errors(a, sc.albedo)
+    # the rounds lower the squared error the frames are explained with (over-relaxed steps and the light
+    # pruning let it rise a little in a round, not more)
+    assert residuals[-1] < 0.15 * residuals[0] and all(b < 1.05 * r for r, b in zip(residuals, residuals[1:])), residuals
+    assert e["val_err_scaled"] < 0.75 * e0["val_err_scaled"], (e0, e)
+    # the gauge: the statistical albedo's colour balance and brightness are kept
+    seen = a.seen
+    assert np.allclose(np.median(a.rgb[seen] / a0.rgb[seen], axis=0), 1.0, atol=2e-3)
+    # what is left once the white balance is set right (the one thing the frames cannot fix)
+    from tasks.metrics import white_balanced
+
+    wb = hsv_errors(linear_to_srgb(np.clip(white_balanced(a.rgb, sc.albedo), 0, 1)), linear_to_srgb(sc.albedo))
+    wb0 = hsv_errors(linear_to_srgb(np.clip(white_balanced(a0.rgb, sc.albedo), 0, 1)), linear_to_srgb(sc.albedo))
+    assert wb["hue_err"] < 0.5 * wb0["hue_err"] and wb["sat_err"] < 0.7 * wb0["sat_err"], (wb0, wb)
+
+
+def test_refined_albedo_fills_unseen_vertices_is_deterministic_and_names_bad_input(scene, samples):
     a0 = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
-    shading = [estimate_lights(s, a0, b, scene.topology, scene.camera, LightParams(frame=s.frame))[1]
-               for s, b in zip(samples, scene.bodies)]
-    a1 = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading)
-    e0, e1 = _albedo_errors(a0, scene.albedo), _albedo_errors(a1, scene.albedo)
-    assert e1["val_err_scaled"] < e0["val_err_scaled"], (e0, e1)
-    assert e1["hue_err"] < 0.02 and e1["sat_err"] < 0.08, e1
-    with pytest.raises(InputError, match="shading must be one"):
-        estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading[:2])
+    systems = [light_system(s, b, scene.topology, scene.camera, LightParams(frame=s.frame)) for s, b in zip(samples, scene.bodies)]
+    shading = [solve_frame_lights(y, s, a0, b, scene.topology, LightParams(frame=s.frame))[1]
+               for y, s, b in zip(systems, samples, scene.bodies)]
+    hidden = scene.bodies[0].vertices[:, 2] > 1.2  # the sphere's top: never sampled here
+    cut = [ColorSamples(rgb=s.rgb, valid=s.valid & ~hidden, ao=s.ao, cos_view=s.cos_view, frame=s.frame) for s in samples]
+    a = refine_albedo(cut, shading, a0, a0, scene.topology, scene.bodies[0], RefineParams())
+    assert not a.seen[hidden].any() and a.seen[~hidden].any()
+    # each unseen vertex takes the median of its class's seen ones, or in a class seen nowhere, its nearest
+    # seen mesh neighbour's
+    by_class = np.zeros(len(a0.label), bool)
+    for lab in np.unique(a0.label[hidden]):
+        have = (a0.label == lab) & a.seen
+        if have.any():
+            fill = hidden & (a0.label == lab)
+            assert np.allclose(a.rgb[fill], np.median(a.rgb[have], axis=0), atol=1e-4), lab
+            by_class |= fill
+    grown = hidden & ~by_class
+    assert grown.any() and by_class.any()  # both cases happen on this sphere
+    donors = {tuple(c) for c in a.rgb[~grown]}
+    assert all(tuple(c) in donors for c in a.rgb[grown])
+    again = refine_albedo(cut, shading, a0, a0, scene.topology, scene.bodies[0], RefineParams())
+    assert np.array_equal(a.rgb, again.rgb) and a.rgb.dtype == np.float32
+    with pytest.raises(InputError, match="one shading per frame of samples is needed, got 8 frames of samples and 2"):
+        refine_albedo(samples, shading[:2], a0, a0, scene.topology, scene.bodies[0], RefineParams())
+    with pytest.raises(InputError, match=r"frame 3: expected samples rgb \(\d+, 3\), valid \(\d+,\) and shading"):
+        refine_albedo(samples, shading[:3] + [shading[3][:10]] + shading[4:], a0, a0, scene.topology, scene.bodies[0], RefineParams())
+
+
+def test_the_light_system_is_the_geometry_part_of_a_light_solve(scene, samples):
+    a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    s, b = samples[1], scene.bodies[1]
+    p = LightParams(frame=1, spacing=0.08)  # coarser than the sphere's vertices
+    y = light_system(s, b, scene.topology, scene.camera, p)
+    assert y.transport.dtype == np.float16 and y.transport.shape == (len(y.rows), len(y.positions))
+    assert s.valid[y.rows].all() and len(y.rows) < s.valid.sum()  # an equidistant subset of the sampled vertices
+    exact = light_transport(b.vertices[y.rows], b.normals[y.rows], y.positions, None)
+    lit = exact > 1e-4
+    assert (y.matrix()[lit] <= exact[lit] * 1.002).all()  # shadows only take light away; float16 keeps 1e-3
+    L, sh = solve_frame_lights(y, s, a, b, scene.topology, p)
+    L2, sh2 = estimate_lights(s, a, b, scene.topology, scene.camera, p)
+    assert np.array_equal(L.intensity, L2.intensity) and np.array_equal(sh, sh2)
+    with pytest.raises(InputError, match="the light system is frame 1's"):
+        solve_frame_lights(y, samples[2], a, scene.bodies[2], scene.topology, p.model_copy(update={"frame": 2}))
 
 
 def test_albedo_without_samples_names_the_frames(scene, samples):
@@ -189,14 +259,19 @@ def test_hole_filling_grows_from_the_nearest_neighbour():
     assert (out2[12:] == 2).all()
 
 
-def _rounds(scene, samples, rounds: int):
-    """The stage's loop: the statistical albedo, then `rounds` times lights -> shading-divided albedo."""
-    a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+def _rounds(scene, samples, rounds: int, trace: bool = False):
+    """The stage's loop: the statistical albedo, then `rounds` times lights -> least-squares albedo
+    (with trace: every round's albedo and the mean light residual of each round's solves)."""
+    a0 = a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
+    systems = [light_system(s, b, scene.topology, scene.camera, LightParams(frame=s.frame)) for s, b in zip(samples, scene.bodies)]
+    albedos, residuals = [a0], []
     for _ in range(rounds):
-        shading = [estimate_lights(s, a, b, scene.topology, scene.camera, LightParams(frame=s.frame))[1]
-                   for s, b in zip(samples, scene.bodies)]
-        a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams(), shading=shading)
-    return a
+        solved = [solve_frame_lights(y, s, a, b, scene.topology, LightParams(frame=s.frame))
+                  for y, s, b in zip(systems, samples, scene.bodies)]
+        residuals.append(float(np.mean([L.residual for L, _ in solved])))
+        a = refine_albedo(samples, [sh for _, sh in solved], a, a0, scene.topology, scene.bodies[0], RefineParams())
+        albedos.append(a)
+    return (albedos, residuals) if trace else a
 
 
 def test_lights_recover_the_key_light_and_relight_the_sphere(scene, samples):
@@ -251,6 +326,34 @@ def _lights(frame: int, valid: bool = True, scale: float = 1.0) -> Lights:
     inten = np.array([[scale, scale, scale], [0, 0, 0], [0, 0, 0]], np.float32) if valid else np.zeros((3, 3), np.float32)
     return Lights(positions=pos, intensity=inten, ambient=np.full(3, 0.1 * scale, np.float32), centre=np.array([0, 0, 1.0], np.float32),
                   valid=valid, residual=0.0, points=10, active=int(valid), frame=frame)
+
+
+def test_matched_lights_error_scores_the_lights_as_a_set():
+    from tasks.light.relight import matched_lights_error_deg
+
+    centre = np.zeros(3, np.float32)
+    pos = np.array([[3.0, 0, 0], [0, 3.0, 0]], np.float32)  # two equal lights 90 deg apart
+    inten = np.ones((2, 3), np.float32)
+    both = Lights(positions=pos, intensity=inten, ambient=np.zeros(3, np.float32), centre=centre, valid=True,
+                  residual=0.0, points=10, active=2, frame=0)
+    assert matched_lights_error_deg(both, pos, inten) == pytest.approx(0.0, abs=1e-4)
+    # only the first recovered: the second true light (half the weight) is 90 deg from it
+    one = Lights(positions=pos, intensity=np.array([[1, 1, 1], [0, 0, 0]], np.float32), ambient=np.zeros(3, np.float32),
+                 centre=centre, valid=True, residual=0.0, points=10, active=1, frame=0)
+    assert matched_lights_error_deg(one, pos, inten) == pytest.approx(0.5 * 0.5 * 90, abs=1e-3)
+    # the brighter of two equal lights is a coin toss; as a set they are found
+    flip = Lights(positions=pos, intensity=np.array([[1, 1, 1], [1.1, 1.1, 1.1]], np.float32), ambient=np.zeros(3, np.float32),
+                  centre=centre, valid=True, residual=0.0, points=10, active=2, frame=0)
+    assert light_direction_error_deg(dominant_direction(flip), true_dominant(pos, inten * [[1.1], [1.0]], centre)) > 80
+    assert matched_lights_error_deg(flip, pos, inten) == pytest.approx(0.0, abs=1e-4)
+    # a light split over neighbouring candidates is one light
+    near = np.array([[3.0, 0, 0], [2.95, 0.3, 0], [2.95, -0.3, 0], [0, 3.0, 0]], np.float32)
+    split = Lights(positions=near, intensity=np.array([[0.4] * 3, [0.3] * 3, [0.3] * 3, [1.0] * 3], np.float32),
+                   ambient=np.zeros(3, np.float32), centre=centre, valid=True, residual=0.0, points=10, active=4, frame=0)
+    assert matched_lights_error_deg(split, pos, inten) < 1.0
+    dark = Lights(positions=pos, intensity=np.zeros((2, 3), np.float32), ambient=np.zeros(3, np.float32), centre=centre,
+                  valid=False, residual=0.0, points=0, active=0, frame=0)
+    assert matched_lights_error_deg(dark, pos, inten) == 180.0
 
 
 def test_smoothing_averages_valid_neighbours_and_borrows_when_blind():

@@ -66,6 +66,16 @@ def test_hsv_errors():
     assert M.hsv_errors(a, b)["hue_err"] == pytest.approx(0.04, abs=1e-5)
 
 
+def test_white_balance_undoes_one_scale_per_channel_only():
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0.1, 0.9, (50, 3))
+    tinted = g * np.array([1.3, 0.9, 0.6])
+    assert np.allclose(M.white_balanced(tinted, g), g)
+    assert M.hsv_errors(tinted, g)["hue_err"] > 0.02
+    noisy = g + rng.normal(0, 0.05, g.shape)  # not a per-channel scale: stays off
+    assert np.abs(M.white_balanced(noisy, g) - g).mean() > 0.02
+
+
 def test_light_direction_and_images():
     assert M.light_direction_error_deg(np.array([1, 0, 0]), np.array([0, 2, 0])) == pytest.approx(90)
     img = np.random.default_rng(1).integers(0, 256, (40, 50, 3), dtype=np.uint8)

@@ -16,8 +16,9 @@ from flows.media import write_png
 from flows.stages import Context
 from flows.stages.body import floor_of
 from schemas.errors import InputError
-from tasks.light.albedo import Albedo, AlbedoParams, estimate_albedo
-from tasks.light.illum import ChooseParams, LightParams, Lights, SmoothParams, choose_albedo, estimate_lights, smooth_lights
+from tasks.light.albedo import Albedo, AlbedoParams, RefineParams, estimate_albedo, refine_albedo
+from tasks.light.illum import (ChooseParams, LightParams, Lights, SmoothParams, choose_albedo, light_system, smooth_lights,
+                               solve_frame_lights)
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
 
@@ -58,35 +59,41 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          inputs={"frame": ing["frames"][f], "mask": masks[f], "body": bodies[f], "topology": topo, "camera": camera},
                          params=SampleParams(frame=f, floor=floor), frame=f))
         samples[f] = Out(n.id)
-    shading: list[Out] | None = None
-    albedos: list[Out] = []
-    fitted: list[Out] = []
-    rounds_raw: list[dict[int, Out]] = []
-    rounds = ctx.seq.spec.light.refine
-    for r in range(rounds + 1):  # round 0: the thesis' statistical albedo; then refinements
-        albedo = ctx.add(Node(f"light/{tag}albedo/{r}", estimate_albedo, STAGE,
-                              inputs={"samples": [samples[f] for f in indices], "topology": topo, "reference": bodies[indices[0]],
-                                      **({"shading": shading} if shading is not None else {})},
-                              params=AlbedoParams()))
+    systems: dict[int, Out] = {}
+    for f in indices:
+        n = ctx.add(Node(f"light/{tag}system/{f:06d}", light_system, STAGE,
+                         inputs={"samples": samples[f], "body": bodies[f], "topology": topo, "camera": camera},
+                         params=LightParams(frame=f, floor=floor), frame=f))
+        systems[f] = Out(n.id)
+
+    def solve(tag_r: str, albedo: Out) -> dict[int, Out]:
         raw: dict[int, Out] = {}
         for f in indices:
-            n = ctx.add(Node(f"light/{tag}raw/{r}/{f:06d}", estimate_lights, STAGE,
-                             inputs={"samples": samples[f], "albedo": Out(albedo.id), "body": bodies[f], "topology": topo, "camera": camera},
+            n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
+                             inputs={"system": systems[f], "samples": samples[f], "albedo": albedo, "body": bodies[f], "topology": topo},
                              params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
             raw[f] = Out(n.id, "lights")
-        shading = [Out(raw[f].node, "shading") for f in indices]
+        return raw
+
+    # round 0: the thesis' statistical albedo; then rounds of alternating least squares
+    first = ctx.add(Node(f"light/{tag}albedo/0", estimate_albedo, STAGE,
+                         inputs={"samples": [samples[f] for f in indices], "topology": topo, "reference": bodies[indices[0]]},
+                         params=AlbedoParams()))
+    albedos: list[Out] = [Out(first.id)]
+    rounds_raw: list[dict[int, Out]] = [solve("0/", albedos[0])]
+    for r in range(1, ctx.seq.spec.light.refine + 1):
+        shading = [Out(rounds_raw[-1][f].node, "shading") for f in indices]
+        albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
+                              inputs={"samples": [samples[f] for f in indices], "shading": shading, "previous": albedos[-1],
+                                      "initial": albedos[0], "topology": topo, "reference": bodies[indices[0]]},
+                              params=RefineParams()))
         albedos.append(Out(albedo.id))
-        fitted += [raw[f] for f in indices]
-        rounds_raw.append(raw)
+        rounds_raw.append(solve(f"{r}/", albedos[-1]))
+    fitted = [raw[f] for raw in rounds_raw for f in indices]
     # the round whose lights fit best; lights solved with it again are the cached ones of that round
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(indices))))
-    raw = {}
-    for f in indices:
-        n = ctx.add(Node(f"light/{tag}raw/{f:06d}", estimate_lights, STAGE,
-                         inputs={"samples": samples[f], "albedo": Out(albedo.id), "body": bodies[f], "topology": topo, "camera": camera},
-                         params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
-        raw[f] = Out(n.id, "lights")
+    raw = solve("", Out(albedo.id))
     fps = float(ing.get("fps") or 25.0)
     reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]
     lights: dict[int, Out] = {}
@@ -108,7 +115,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
     return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos,
-            "rounds_raw": rounds_raw, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
+            "rounds_raw": rounds_raw, "systems": systems, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
 
 
 def build(ctx: Context) -> bool:
@@ -196,8 +203,8 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
 
 def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     from tasks.light.illum import dominant_direction
-    from tasks.light.relight import true_dominant, unwrap_azimuth
-    from tasks.metrics import hsv_errors, light_direction_error_deg
+    from tasks.light.relight import matched_lights_error_deg, true_dominant, unwrap_azimuth
+    from tasks.metrics import hsv_errors, light_direction_error_deg, white_balanced
     from tasks.render.color import linear_to_srgb
 
     frames = o["frames"]
@@ -205,8 +212,8 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     lights = {f: ctx.read(o["lights"][f], Lights) for f in frames}
     raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
-    # a frame's work: its samples and its light solve in every round (the final solve is a cached one)
-    per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames])]
+    # a frame's work: its samples, its light system and its light solve in every round (the final solve is a cached one)
+    per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames]), ctx.wall_s([o["systems"][f] for f in frames])]
                        + [ctx.wall_s([r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
     chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
@@ -232,13 +239,17 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     errs = hsv_errors(linear_to_srgb(est), linear_to_srgb(truth_rgb))
     seen = alb.seen
     errs_seen = hsv_errors(linear_to_srgb(est[seen]), linear_to_srgb(truth_rgb[seen])) if seen.any() else errs
+    # coloured lights leave one scale per channel open (an albedo k_c rho under lights x / k_c renders the same
+    # frames): the errors once that white balance is set right are what the frames could tell
+    errs_wb = hsv_errors(linear_to_srgb(np.clip(white_balanced(est, truth_rgb), 0, 1)), linear_to_srgb(truth_rgb))
     plan = ctx.read(synth["plan"])
     from tasks.light.sample import PosedSurface
 
-    est_dir, true_dir, chroma = [], [], []
+    est_dir, true_dir, chroma, matched = [], [], [], []
     for f in frames:
         centre = ctx.read(synth["bodies"][f], PosedSurface).vertices.mean(0)
         t = true_dominant(plan["light_pos"][f], plan["light_rgb"][f], centre)
+        matched.append(matched_lights_error_deg(lights[f], plan["light_pos"][f], plan["light_rgb"][f]))
         e = dominant_direction(lights[f])
         est_dir.append(e)
         true_dir.append(t)
@@ -253,9 +264,12 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     out |= {
         **{k: round(v, 5) for k, v in errs.items()},
         **{f"seen.{k}": round(v, 5) for k, v in errs_seen.items()},
+        "white_balanced.hue_err": round(errs_wb["hue_err"], 5),
+        "white_balanced.sat_err": round(errs_wb["sat_err"], 5),
         "light_dir_err_deg_median": round(float(np.median(ang)), 3),
         "light_dir_err_deg_mean": round(float(np.mean(ang)), 3),
         "light_color_err": round(float(np.mean(chroma)), 5) if chroma else 1.0,
+        "lights_matched_err_deg_median": round(float(np.median(matched)), 3),
     }
     az_t = unwrap_azimuth(true_dir)
     if np.ptp(az_t) > np.radians(30) and lit.all():  # the true light moves: does the recovered one follow?
@@ -263,7 +277,7 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-COMPARED = ("hue_err", "sat_err", "val_err_scaled", "light_dir_err_deg_median", "light_color_err")
+COMPARED = ("hue_err", "sat_err", "val_err_scaled", "light_dir_err_deg_median", "light_color_err", "lights_matched_err_deg_median")
 
 
 def metrics(ctx: Context) -> dict[str, float] | None:

@@ -14,6 +14,11 @@
 The k-means centres are fitted on a seeded subset of the samples (`fit_samples`), then every
 sample is assigned to its nearest centre: deterministic and fast on millions of samples.
 The output is quantised (HSV to 1/4096) so that unchanged inputs give identical bytes.
+
+Beyond the thesis, `refine_albedo` then alternates with the per-frame light solves
+(tasks/light/illum.py) in rounds of least squares: the statistical albedo keeps the colour of
+the light that falls on a surface most often, which under coloured lights from different
+sides is not the surface's own.
 """
 
 from __future__ import annotations
@@ -58,8 +63,7 @@ class Albedo:
 class AlbedoParams(TaskParams):
     k_hue: int = Field(default=20, ge=1, description="thesis §5.2.2: hue clusters kH")
     k_sv: int = Field(default=3, ge=1, description="thesis §5.2.2: saturation/value clusters kSV per hue cluster")
-    ao_normalise: bool = Field(default=True, description="thesis §5.2.1: divide V by the vertex's ambient-occlusion ratio (without `shading`)")
-    min_shading: float = Field(default=0.15, ge=0, lt=1, description="with `shading`: drop samples shaded less than this fraction of their frame's median")
+    ao_normalise: bool = Field(default=True, description="thesis §5.2.1: divide V by the vertex's ambient-occlusion ratio")
     ao_min: float = Field(default=0.25, gt=0, le=1, description="ambient-occlusion ratios below this count as this (no division blow-up)")
     fit_samples: int = Field(default=200_000, ge=1000, description="samples the k-means centres are fitted on (seeded subset)")
     iterations: int = Field(default=30, ge=1, description="k-means iterations")
@@ -113,17 +117,11 @@ def grow_labels(label: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> n
     return out
 
 
-@task(version=1, libraries=("scipy",))
+@task(version=2, libraries=("scipy",))
 def estimate_albedo(samples: list[ColorSamples], topology: MeshTopology, reference: PosedSurface,
-                    params: AlbedoParams, shading: list[np.ndarray] | None = None) -> Albedo:
+                    params: AlbedoParams) -> Albedo:
     """Albedo of every vertex from the samples of all frames; `reference` (a posed body of the
-    sequence) gives the mesh distances the hole filling grows along.
-
-    With `shading` (per frame (V, 3) float32, what estimate_lights returns), every sample is
-    first divided by its shading under the frame's recovered lights, channel by channel,
-    instead of by its ambient occlusion (beyond the thesis: the refinement round). That
-    divides out the lights' colours and the vertex's self-shadowing, which a statistical vote
-    cannot separate from the surface's own colour."""
+    sequence) gives the mesh distances the hole filling grows along."""
     if not samples:
         raise InputError("estimate_albedo needs the colour samples of at least one frame, got none")
     V = len(reference.vertices)
@@ -133,21 +131,12 @@ def estimate_albedo(samples: list[ColorSamples], topology: MeshTopology, referen
             raise InputError(f"colour samples of frame {s.frame}: expected rgb ({V}, 3), valid and ao ({V},) for the "
                              f"reference body's {V} vertices, got {s.rgb.shape}, {s.valid.shape}, {s.ao.shape}")
     keep = [s.valid for s in samples]
-    if shading is not None:
-        if len(shading) != len(samples) or any(np.shape(sh) != (V, 3) for sh in shading):
-            raise InputError(f"estimate_albedo: shading must be one ({V}, 3) array per frame of samples ({len(samples)}), "
-                             f"got {[np.shape(sh) for sh in shading][:3]}... ({len(shading)})")
-        lum = [sh @ np.array([0.2126, 0.7152, 0.0722], np.float32) for sh in shading]
-        keep = [k & (lm > params.min_shading * (np.median(lm[k]) if k.any() else 0.0)) & (sh.min(1) > 0)
-                for k, lm, sh in zip(keep, lum, shading)]
     vert = np.concatenate([np.nonzero(k)[0] for k in keep])
     if vert.size == 0:
         raise InputError(f"estimate_albedo: no frame has a valid colour sample (frames used: {_ranges(frames)}); "
                          "is the body visible and inside the actor's mask?")
     rgb = np.concatenate([s.rgb[k] for s, k in zip(samples, keep)]).astype(np.float32)
-    if shading is not None:
-        rgb = rgb / np.concatenate([sh[k] for sh, k in zip(shading, keep)]).astype(np.float32)
-    elif params.ao_normalise:
+    if params.ao_normalise:
         ao = np.concatenate([s.ao[k] for s, k in zip(samples, keep)])
         rgb = rgb / np.maximum(ao, params.ao_min)[:, None]
     hsv = rgb_to_hsv(rgb)
@@ -183,6 +172,89 @@ def estimate_albedo(samples: list[ColorSamples], topology: MeshTopology, referen
              len(hsv), len(frames), int(seen.sum()), V, K, len(np.unique(vlabel)))
     return Albedo(rgb=hsv_to_rgb(out_hsv), hsv=out_hsv, label=vlabel.astype(np.int16), seen=seen, votes=count.astype(np.int32),
                   centres=centres, frames=frames, samples=int(len(hsv)))
+
+
+class RefineParams(TaskParams):
+    relaxation: float = Field(default=1.5, gt=0, lt=2, description=(
+        "over-relaxation of each round's step toward the least-squares albedo (1: plain alternating least squares; "
+        "1.5 reaches in 8 rounds what plain steps reach in about 14, measured on yoga's true body)"))
+    floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
+
+
+@task(version=1)
+def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previous: Albedo, initial: Albedo,
+                  topology: MeshTopology, reference: PosedSurface, params: RefineParams) -> Albedo:
+    """One round of alternating least squares between the albedo and the lights (beyond the
+    thesis, whose albedo is its statistical estimate alone).
+
+    With every frame's shading s_fv (V, 3) under the lights just solved with `previous`, the
+    albedo that best explains the samples b_fv = rho_v * s_fv over all frames is, channel by
+    channel, rho_v = sum_f b_fv s_fv / sum_f s_fv^2; the round moves `previous` toward it by
+    `relaxation`. Alternating this with the per-frame light solves lowers the same squared
+    error every round, and separates a surface's colour from the colour of the light on it,
+    which the statistical vote cannot where coloured lights shine from different sides.
+
+    Images fix the albedo only up to one scale per channel: an albedo k_c rho and lights
+    x / k_c render the same frames (a white balance). The refined albedo keeps the colour
+    balance and brightness of `initial` (the statistical estimate: the thesis' own
+    assumption): it is scaled, channel by channel, so that its median ratio to `initial`
+    over the seen vertices is 1. Vertices without a sample take the albedo of their nearest
+    seen vertices of their statistical class (`initial`'s label: its hole filling gave the
+    unseen ones theirs); a class seen nowhere takes its nearest seen mesh neighbours'. label
+    and centres stay those of `initial`. Quantised to 1/65536 so that unchanged inputs give identical bytes."""
+    if not samples or len(shading) != len(samples):
+        raise InputError(f"refine_albedo: one shading per frame of samples is needed, got {len(samples)} frames of samples "
+                         f"and {len(shading)} shadings")
+    V = len(reference.vertices)
+    for a, name in ((previous, "previous"), (initial, "initial")):
+        if a.rgb.shape != (V, 3):
+            raise InputError(f"refine_albedo: the {name} albedo covers {a.rgb.shape[0]} vertices, the reference body has {V}")
+    num = np.zeros((V, 3))
+    den = np.zeros((V, 3))
+    count = np.zeros(V, np.int64)
+    for s, sh in zip(samples, shading):
+        if s.rgb.shape != (V, 3) or s.valid.shape != (V,) or np.shape(sh) != (V, 3):
+            raise InputError(f"refine_albedo, frame {s.frame}: expected samples rgb ({V}, 3), valid ({V},) and shading ({V}, 3), "
+                             f"got {s.rgb.shape}, {s.valid.shape}, {np.shape(sh)}")
+        k = s.valid & (np.min(sh, axis=1) > 0)
+        b, w = s.rgb[k].astype(np.float64), np.asarray(sh)[k].astype(np.float64)
+        num[k] += b * w
+        den[k] += w * w
+        count[k] += 1
+    seen = count > 0
+    if not seen.any():
+        raise InputError(f"refine_albedo: no frame has a valid sample with nonzero shading (frames used: "
+                         f"{_ranges([int(s.frame) for s in samples])})")
+    prev = previous.rgb.astype(np.float64)
+    rho = prev.copy()
+    rho[seen] = prev[seen] + params.relaxation * (num[seen] / den[seen] - prev[seen])
+    rho = np.maximum(rho, params.floor)
+    # the gauge: the initial albedo's colour balance and brightness
+    ref = np.maximum(initial.rgb[seen].astype(np.float64), params.floor)
+    rho /= np.median(rho[seen] / ref, axis=0)[None]
+    rho = _fill_unseen(rho, seen, initial.label, reference, topology)
+    rgb = (np.round(np.maximum(rho, params.floor) * 65536.0) / 65536.0).astype(np.float32)
+    log.info("albedo refined on %d frames: %d/%d vertices seen", len(samples), int(seen.sum()), V)
+    return Albedo(rgb=rgb, hsv=rgb_to_hsv(rgb).astype(np.float32), label=initial.label, seen=seen, votes=count.astype(np.int32),
+                  centres=initial.centres, frames=[int(s.frame) for s in samples], samples=int(count.sum()))
+
+
+def _fill_unseen(rho: np.ndarray, seen: np.ndarray, label: np.ndarray, reference: PosedSurface,
+                 topology: MeshTopology) -> np.ndarray:
+    """rho (V, 3) with every unseen vertex given the median of the seen vertices of its label,
+    or where its label has none, its nearest seen mesh neighbour's value."""
+    out = rho.copy()
+    done = seen.copy()
+    for lab in np.unique(label[~seen]):
+        members = label == lab
+        have = members & seen
+        if have.any():
+            out[members & ~seen] = np.median(rho[have], axis=0)
+            done |= members
+    if not done.all():
+        source = grow_labels(np.where(done, np.arange(len(rho)), -1), reference.vertices.astype(np.float64), topology.faces)
+        out = out[source]
+    return out
 
 
 def _ranges(frames: list[int]) -> str:

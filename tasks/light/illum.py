@@ -1,5 +1,10 @@
 """Per-frame scene illumination from the posed body, its albedo and the frame (thesis §5.3).
 
+Two tasks per frame: `light_system` (the candidates and the light transport of the frame's
+surface points, shadow rays included: the geometry's part, computed once) and
+`solve_frame_lights` (the intensities for an albedo: run again in every round of the albedo
+refinement). `estimate_lights` is both in one call.
+
 Candidate lights: L = 400 point lights on a spherical cap about the body's centre, oriented
 toward the camera, placed equidistantly by a golden spiral [SP06] at `radius` (a room-scale
 distance; the thesis gives none). The thesis' cap is a hemisphere; ours reaches 150° from the
@@ -178,44 +183,116 @@ def solve_lights(G: np.ndarray, albedo: np.ndarray, b: np.ndarray, ambient_col: 
     return x[:L].astype(np.float32), amb.astype(np.float32), res
 
 
-@task(version=1, libraries=("embreex", "scipy"))
-def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, topology: MeshTopology, camera: Camera,
-                    params: LightParams) -> tuple[Lights, np.ndarray]:
-    """The frame's lights from its colour samples, the sequence's albedo and the posed body;
-    and the shading (V, 3) float32 they give every validly sampled vertex (irradiance / pi
-    per channel, shadows included, ambient term included; 0 elsewhere), which a refined
-    albedo divides the samples by."""
-    i = params.frame
-    check_surface(body, topology.faces, f"frame {i} body")
+@dataclass(frozen=True)
+class LightSystem:
+    """What one frame's light solve needs of its geometry, computed once and reused by every
+    round of the albedo refinement (the shadow rays are most of a solve's cost).
+
+    positions (L, 3) float32 [m] the candidate lights; centre (3,) float32 [m] the body centre
+    they surround; rows (P,) int32 the vertices of the equidistant subset (validly sampled);
+    transport (P, L) float16 the light transport of those rows (light_transport, shadows
+    included) times `scale` (so that float16 keeps its precision); scale: that factor
+    (pi * radius^2: a light straight above a point at the cap's radius gives 1); frame."""
+
+    positions: np.ndarray
+    centre: np.ndarray
+    rows: np.ndarray
+    transport: np.ndarray
+    scale: float
+    frame: int
+
+    def matrix(self) -> np.ndarray:
+        """(P, L) float64 light transport of the rows (irradiance / pi of a unit light)."""
+        return self.transport.astype(np.float64) / self.scale
+
+
+def _check_inputs(samples: ColorSamples, body: PosedSurface, topology: MeshTopology, frame: int) -> None:
+    check_surface(body, topology.faces, f"frame {frame} body")
     V = len(body.vertices)
-    if samples.valid.shape != (V,) or albedo.rgb.shape != (V, 3):
-        raise InputError(f"frame {i}: samples ({samples.valid.shape}) and albedo ({albedo.rgb.shape}) must cover the body's {V} vertices")
+    if samples.valid.shape != (V,):
+        raise InputError(f"frame {frame}: the colour samples cover {samples.valid.shape[0]} vertices, the body has {V}")
+
+
+def _unit_normals(body: PosedSurface) -> np.ndarray:
+    return (body.normals / np.maximum(np.linalg.norm(body.normals, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _body_scene(body: PosedSurface, topology: MeshTopology, params: LightParams) -> Scene | None:
     v = body.vertices.astype(np.float32)
-    n = body.normals / np.maximum(np.linalg.norm(body.normals, axis=1, keepdims=True), 1e-12)
+    return Scene([Mesh(v, topology.faces, albedo=np.zeros_like(v))], threads=1) if params.shadows else None
+
+
+@task(version=1, libraries=("embreex",))
+def light_system(samples: ColorSamples, body: PosedSurface, topology: MeshTopology, camera: Camera,
+                 params: LightParams) -> LightSystem:
+    """The frame's candidate lights and the light transport (with the body's shadows) of an
+    equidistant subset of its validly sampled vertices: the matrix A of Eq. 5.2 before the
+    albedo. A frame with fewer than 8 valid samples gets no rows (its solve is marked invalid)."""
+    i = params.frame
+    _check_inputs(samples, body, topology, i)
+    v = body.vertices.astype(np.float32)
     centre = v.mean(0)
     positions = candidate_lights(centre, camera_centre(camera, i), params)
-    L = len(positions)
+    idx = np.nonzero(samples.valid)[0]
+    scale = float(np.pi * params.radius ** 2)
+    if idx.size < 8:
+        rows = np.zeros(0, np.int32)
+        G = np.zeros((0, len(positions)), np.float32)
+    else:
+        rows = idx[equidistant_subset(v[idx], params.spacing)].astype(np.int32)
+        scene = _body_scene(body, topology, params)
+        try:
+            G = light_transport(v[rows], _unit_normals(body)[rows], positions, scene)
+        finally:
+            if scene is not None:
+                scene.close()
+    return LightSystem(positions=positions, centre=centre, rows=rows, transport=(G * scale).astype(np.float16),
+                       scale=scale, frame=i)
+
+
+@task(version=1, libraries=("embreex", "scipy"))
+def solve_frame_lights(system: LightSystem, samples: ColorSamples, albedo: Albedo, body: PosedSurface,
+                       topology: MeshTopology, params: LightParams) -> tuple[Lights, np.ndarray]:
+    """The frame's lights from its light system, colour samples and the sequence's albedo
+    (NNLS with the cardinality pruning); and the shading (V, 3) float32 they give every
+    validly sampled vertex (irradiance / pi per channel, shadows and the ambient term
+    included; 0 elsewhere), which the albedo refinement divides the samples by."""
+    i = params.frame
+    _check_inputs(samples, body, topology, i)
+    V = len(body.vertices)
+    if albedo.rgb.shape != (V, 3):
+        raise InputError(f"frame {i}: the albedo covers {albedo.rgb.shape[0]} vertices, the body has {V}")
+    if system.frame != i or system.transport.shape != (len(system.rows), len(system.positions)):
+        raise InputError(f"frame {i}: the light system is frame {system.frame}'s with transport {system.transport.shape} "
+                         f"for {len(system.rows)} rows and {len(system.positions)} lights")
+    positions, L = system.positions, len(system.positions)
     idx = np.nonzero(samples.valid)[0]
     shading = np.zeros((V, 3), np.float32)
-    if idx.size < 8:  # nothing to estimate from: the smoothing node borrows a neighbour's lights
+    if len(system.rows) == 0:  # nothing to estimate from: the smoothing node borrows a neighbour's lights
         return Lights(positions=positions, intensity=np.zeros((L, 3), np.float32), ambient=np.zeros(3, np.float32),
-                      centre=centre, valid=False, residual=0.0, points=int(idx.size), active=0, frame=i), shading
-    sub = idx[equidistant_subset(v[idx], params.spacing)]
-    scene = Scene([Mesh(v, topology.faces, albedo=np.zeros_like(v))], threads=1) if params.shadows else None
-    try:
-        G = light_transport(v[sub], n[sub], positions, scene)
-        rho = albedo.rgb[sub].astype(np.float64)
-        amb_col = samples.ao[sub].astype(np.float64) if params.ambient else None
-        x, amb, res = solve_lights(G.astype(np.float64), rho, samples.rgb[sub], amb_col, params)
-        on = np.nonzero(x.max(1) > 0)[0]
-        if on.size:
-            shading[idx] = light_transport(v[idx], n[idx], positions[on], scene) @ x[on]
-        shading[idx] += samples.ao[idx, None] * amb[None]
-    finally:
-        if scene is not None:
-            scene.close()
-    return Lights(positions=positions, intensity=x, ambient=amb, centre=centre, valid=True, residual=round(res, 6),
+                      centre=system.centre, valid=False, residual=0.0, points=int(idx.size), active=0, frame=i), shading
+    sub = system.rows
+    amb_col = samples.ao[sub].astype(np.float64) if params.ambient else None
+    x, amb, res = solve_lights(system.matrix(), albedo.rgb[sub].astype(np.float64), samples.rgb[sub], amb_col, params)
+    on = np.nonzero(x.max(1) > 0)[0]
+    if on.size:
+        scene = _body_scene(body, topology, params)
+        try:
+            shading[idx] = light_transport(body.vertices[idx].astype(np.float32), _unit_normals(body)[idx], positions[on], scene) @ x[on]
+        finally:
+            if scene is not None:
+                scene.close()
+    shading[idx] += samples.ao[idx, None] * amb[None]
+    return Lights(positions=positions, intensity=x, ambient=amb, centre=system.centre, valid=True, residual=round(res, 6),
                   points=int(sub.size), active=int(on.size), frame=i), shading
+
+
+@task(version=2, libraries=("embreex", "scipy"))
+def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, topology: MeshTopology, camera: Camera,
+                    params: LightParams) -> tuple[Lights, np.ndarray]:
+    """The frame's lights and shading in one call: light_system then solve_frame_lights."""
+    system = light_system(samples, body, topology, camera, params)
+    return solve_frame_lights(system, samples, albedo, body, topology, params)
 
 
 class SmoothParams(TaskParams):

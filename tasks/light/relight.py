@@ -132,6 +132,41 @@ def true_dominant(positions: np.ndarray, intensity: np.ndarray, centre: np.ndarr
     return (d[k] / np.sqrt(dist2[k])).astype(np.float32)
 
 
+def matched_lights_error_deg(lights: Lights, positions: np.ndarray, intensity: np.ndarray, min_share: float = 0.1,
+                             cone_deg: float = 25.0) -> float:
+    """Angle [deg] between the recovered and the true lights as sets (beyond the dominant
+    light, which is ill-posed where two lights shine about equally bright): the mean of
+    (a) over the true lights (K, 3 positions, K, 3 intensities), weighted by the luminous
+    irradiance each gives the body's centre, the angle to the nearest recovered light, and
+    (b) over the recovered lights (the active candidates grouped within `cone_deg` of the
+    brightest left) with at least `min_share` of the recovered luminance, weighted by it, the
+    angle to the nearest true light. 180 when nothing was recovered."""
+    lum = (lights.intensity @ LUMA).astype(np.float64)
+    if lum.max() <= 0:
+        return 180.0
+    # a light the solver split over neighbouring candidates counts as one (as in dominant_direction)
+    dirs = lights.directions().astype(np.float64)
+    left = list(np.argsort(-lum, kind="stable")[: int((lum > 0).sum())])
+    rec, power = [], []
+    while left:
+        k = left[0]
+        near = [j for j in left if dirs[j] @ dirs[k] > np.cos(np.radians(cone_deg))]
+        m = (dirs[near] * lum[near, None]).sum(0)
+        rec.append(m / np.linalg.norm(m))
+        power.append(lum[near].sum())
+        left = [j for j in left if j not in near]
+    rec, power = np.array(rec), np.array(power)
+    strong = power >= min_share * power.sum()
+    rec, u = rec[strong], power[strong] / power[strong].sum()
+    d = np.asarray(positions, np.float64) - lights.centre.astype(np.float64)[None]
+    dist2 = (d ** 2).sum(1)
+    tru = d / np.sqrt(dist2)[:, None]
+    w = (np.asarray(intensity, np.float64) @ LUMA) / np.maximum(dist2, 1e-12)
+    w = w / w.sum()
+    ang = np.degrees(np.arccos(np.clip(tru @ rec.T, -1.0, 1.0)))  # (K, strong)
+    return float(0.5 * ((w * ang.min(1)).sum() + (u * ang.min(0)).sum()))
+
+
 def unwrap_azimuth(directions: np.ndarray) -> np.ndarray:
     """(N,) unwrapped azimuth [rad] about the world's vertical of (N, 3) directions."""
     d = np.asarray(directions, np.float64)

@@ -11,9 +11,10 @@ from tasks.metrics.core import (
     psnr,
     ssim,
     vertex_error,
+    white_balanced,
 )
 
 __all__ = [
     "boundary_f", "hsv_errors", "joint_angle_errors_deg", "light_direction_error_deg", "mask_iou",
-    "mpjpe", "pa_mpjpe", "psnr", "ssim", "vertex_error",
+    "mpjpe", "pa_mpjpe", "psnr", "ssim", "vertex_error", "white_balanced",
 ]

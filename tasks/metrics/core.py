@@ -114,6 +114,18 @@ def hsv_errors(pred_rgb: np.ndarray, gt_rgb: np.ndarray) -> dict[str, float]:
     }
 
 
+def white_balanced(pred_rgb: np.ndarray, gt_rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) linear RGB `pred_rgb` times one scale per channel, the median ratio of `gt_rgb`
+    to it (robust, and the same weight for dark colours as for bright): what of an albedo's
+    error is left once the white balance (the per-channel scale that images under coloured
+    lights cannot fix) is set right."""
+    _same_shape(pred_rgb, gt_rgb, "white_balanced")
+    p, g = np.asarray(pred_rgb, float), np.asarray(gt_rgb, float)
+    ok = (p > 1e-6).all(1) & (g > 1e-6).all(1)
+    k = np.median(g[ok] / p[ok], axis=0) if ok.any() else np.ones(p.shape[1])
+    return p * k[None]
+
+
 def light_direction_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Angle [deg] between (..., 3) direction vectors (any length)."""
     _same_shape(pred, gt, "light_direction_error_deg")
