@@ -225,11 +225,25 @@ def test_the_light_system_is_the_geometry_part_of_a_light_solve(scene, samples):
     s, b = samples[1], scene.bodies[1]
     p = LightParams(frame=1, spacing=0.08)  # coarser than the sphere's vertices
     y = light_system(s, b, scene.topology, scene.camera, p)
-    assert y.transport.dtype == np.float16 and y.transport.shape == (len(y.rows), len(y.positions))
-    assert s.valid[y.rows].all() and len(y.rows) < s.valid.sum()  # an equidistant subset of the sampled vertices
-    exact = light_transport(b.vertices[y.rows], b.normals[y.rows], y.positions, None)
-    lit = exact > 1e-4
-    assert (y.matrix()[lit] <= exact[lit] * 1.002).all()  # shadows only take light away; float16 keeps 1e-3
+    assert np.array_equal(y.sampled, np.nonzero(s.valid)[0]) and y.visible.dtype == np.uint8
+    assert len(y.rows) < len(y.sampled)  # an equidistant subset of the sampled vertices
+    vis = y.visibility()
+    assert vis.shape == (len(y.sampled), len(y.positions))
+    facing = light_transport(b.vertices[y.sampled], b.normals[y.sampled], y.positions, None) > 0
+    assert not (vis & ~facing).any() and vis.sum() > 0.9 * facing.sum()  # a convex sphere shadows nothing it faces away from
+    # a wall between the sphere and half the candidates: their light no longer reaches it
+    import trimesh
+
+    wall = trimesh.creation.box(extents=(0.05, 4.0, 4.0))
+    wall.apply_translation([-0.45, 0.0, 1.0])
+    topo2 = MeshTopology(np.concatenate([scene.faces, wall.faces + len(b.vertices)]).astype(np.int32))
+    both = PosedSurface(np.concatenate([b.vertices, wall.vertices]).astype(np.float32),
+                        np.concatenate([b.normals, wall.vertex_normals]).astype(np.float32))
+    s2 = ColorSamples(rgb=np.pad(s.rgb, ((0, len(wall.vertices)), (0, 0))), valid=np.pad(s.valid, (0, len(wall.vertices))),
+                      ao=np.pad(s.ao, (0, len(wall.vertices))), cos_view=np.pad(s.cos_view, (0, len(wall.vertices))), frame=1)
+    y2 = light_system(s2, both, topo2, scene.camera, p)
+    behind = y2.positions[:, 0] < -0.6
+    assert behind.any() and y2.visibility()[:, behind].mean() < 0.05 < vis[:, behind].mean()
     L, sh = solve_frame_lights(y, s, a, b, scene.topology, p)
     L2, sh2 = estimate_lights(s, a, b, scene.topology, scene.camera, p)
     assert np.array_equal(L.intensity, L2.intensity) and np.array_equal(sh, sh2)

@@ -1,9 +1,9 @@
 """Per-frame scene illumination from the posed body, its albedo and the frame (thesis §5.3).
 
-Two tasks per frame: `light_system` (the candidates and the light transport of the frame's
-surface points, shadow rays included: the geometry's part, computed once) and
+Two tasks per frame: `light_system` (the candidates, the surface points, and which candidates
+each sampled vertex sees past the body: the shadow rays, computed once) and
 `solve_frame_lights` (the intensities for an albedo: run again in every round of the albedo
-refinement). `estimate_lights` is both in one call.
+refinement, with no ray cast). `estimate_lights` is both in one call.
 
 Candidate lights: L = 400 point lights on a spherical cap about the body's centre, oriented
 toward the camera, placed equidistantly by a golden spiral [SP06] at `radius` (a room-scale
@@ -131,21 +131,47 @@ def equidistant_subset(points: np.ndarray, spacing: float) -> np.ndarray:
     return np.sort(first)
 
 
-def light_transport(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, scene: Scene | None) -> np.ndarray:
+def _facing(points: np.ndarray, normals: np.ndarray, lights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, L) float64 distances from each point (P, 3) to each light (L, 3) and the cosines
+    between the normal (P, 3, unit) and the direction to the light; by products of (P, 3) and
+    (L, 3), without a (P, L, 3) array."""
+    p, n, l = (np.asarray(a, np.float64) for a in (points, normals, lights))
+    d2 = (p * p).sum(1)[:, None] + (l * l).sum(1)[None] - 2.0 * (p @ l.T)
+    d = np.sqrt(np.maximum(d2, 1e-24))
+    cos = (n @ l.T - (n * p).sum(1)[:, None]) / d
+    return d, cos
+
+
+def light_transport(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, scene: Scene | None,
+                    visible: np.ndarray | None = None) -> np.ndarray:
     """(P, L) float32: irradiance / pi a unit-intensity point light at `lights` (L, 3) gives
-    each point (P, 3) with unit normal (P, 3), zero where `scene` blocks the way."""
-    to = lights[None].astype(np.float64) - points[:, None].astype(np.float64)
-    d = np.linalg.norm(to, axis=2)
-    cos = np.einsum("pld,pd->pl", to, normals.astype(np.float64)) / np.maximum(d, 1e-12)
-    G = np.where(cos > 0, cos / (np.pi * np.maximum(d, 1e-12) ** 2), 0.0)
-    if scene is not None:
-        p, l = np.nonzero(G > 0)
-        if p.size:
-            dirs = (to[p, l] / d[p, l, None]).astype(np.float32)
-            start = (points[p] + normals[p] * EPS * 10).astype(np.float32)
-            blocked = scene.occluded(start, dirs, (d[p, l] - EPS * 20).astype(np.float32))
-            G[p[blocked], l[blocked]] = 0.0
+    each point (P, 3) with unit normal (P, 3), zero where `scene` blocks the way (shadow rays)
+    or, instead, where `visible` (P, L) bool (what light_visibility gave) is False."""
+    d, cos = _facing(points, normals, lights)
+    G = np.where(cos > 0, cos / (np.pi * d * d), 0.0)
+    if visible is not None:
+        G[~visible] = 0.0
+    elif scene is not None:
+        G[~light_visibility(points, normals, lights, scene)] = 0.0
     return G.astype(np.float32)
+
+
+def light_visibility(points: np.ndarray, normals: np.ndarray, lights: np.ndarray, scene: Scene) -> np.ndarray:
+    """(P, L) bool: point i (P, 3), unit normal (P, 3), faces light j (L, 3) and nothing of
+    `scene` lies between them (one Embree shadow ray per facing pair)."""
+    d, cos = _facing(points, normals, lights)
+    out = cos > 0
+    p, l = np.nonzero(out)
+    if p.size:
+        pts = np.asarray(points, np.float32)
+        nrm = np.asarray(normals, np.float32)
+        lit = np.asarray(lights, np.float32)
+        dist = d[p, l].astype(np.float32)
+        dirs = (lit[l] - pts[p]) / dist[:, None]
+        start = pts[p] + nrm[p] * np.float32(EPS * 10)
+        blocked = scene.occluded(start, dirs, dist - np.float32(EPS * 20))
+        out[p[blocked], l[blocked]] = False
+    return out
 
 
 def solve_lights(G: np.ndarray, albedo: np.ndarray, b: np.ndarray, ambient_col: np.ndarray | None,
@@ -185,25 +211,26 @@ def solve_lights(G: np.ndarray, albedo: np.ndarray, b: np.ndarray, ambient_col: 
 
 @dataclass(frozen=True)
 class LightSystem:
-    """What one frame's light solve needs of its geometry, computed once and reused by every
-    round of the albedo refinement (the shadow rays are most of a solve's cost).
+    """What one frame's light solve needs of its geometry beyond the posed body, computed
+    once and reused by every round of the albedo refinement (the shadow rays are most of a
+    solve's cost).
 
     positions (L, 3) float32 [m] the candidate lights; centre (3,) float32 [m] the body centre
-    they surround; rows (P,) int32 the vertices of the equidistant subset (validly sampled);
-    transport (P, L) float16 the light transport of those rows (light_transport, shadows
-    included) times `scale` (so that float16 keeps its precision); scale: that factor
-    (pi * radius^2: a light straight above a point at the cap's radius gives 1); frame."""
+    they surround; sampled (N,) int32 the validly sampled vertices; rows (P,) int32 positions
+    in `sampled` of the equidistant subset the lights are solved on; visible (N, ceil(L / 8))
+    uint8 which candidates each sampled vertex faces and sees past the body (np.packbits of an
+    (N, L) bool along the lights); frame."""
 
     positions: np.ndarray
     centre: np.ndarray
+    sampled: np.ndarray
     rows: np.ndarray
-    transport: np.ndarray
-    scale: float
+    visible: np.ndarray
     frame: int
 
-    def matrix(self) -> np.ndarray:
-        """(P, L) float64 light transport of the rows (irradiance / pi of a unit light)."""
-        return self.transport.astype(np.float64) / self.scale
+    def visibility(self) -> np.ndarray:
+        """(N, L) bool, unpacked."""
+        return np.unpackbits(self.visible, axis=1, count=len(self.positions)).astype(bool)
 
 
 def _check_inputs(samples: ColorSamples, body: PosedSurface, topology: MeshTopology, frame: int) -> None:
@@ -225,29 +252,32 @@ def _body_scene(body: PosedSurface, topology: MeshTopology, params: LightParams)
 @task(version=1, libraries=("embreex",))
 def light_system(samples: ColorSamples, body: PosedSurface, topology: MeshTopology, camera: Camera,
                  params: LightParams) -> LightSystem:
-    """The frame's candidate lights and the light transport (with the body's shadows) of an
-    equidistant subset of its validly sampled vertices: the matrix A of Eq. 5.2 before the
-    albedo. A frame with fewer than 8 valid samples gets no rows (its solve is marked invalid)."""
+    """The frame's candidate lights, the equidistant subset of its validly sampled vertices
+    that the lights are solved on (the rows of Eq. 5.2), and which candidates every sampled
+    vertex sees (shadow rays against the body: the body shadows itself, an arm over the torso,
+    the far side of a limb; without them lights on the far side of a limb would be credited to
+    the near side). A frame with fewer than 8 valid samples gets no rows (its solve is marked
+    invalid)."""
     i = params.frame
     _check_inputs(samples, body, topology, i)
     v = body.vertices.astype(np.float32)
     centre = v.mean(0)
     positions = candidate_lights(centre, camera_centre(camera, i), params)
-    idx = np.nonzero(samples.valid)[0]
-    scale = float(np.pi * params.radius ** 2)
+    idx = np.nonzero(samples.valid)[0].astype(np.int32)
     if idx.size < 8:
         rows = np.zeros(0, np.int32)
-        G = np.zeros((0, len(positions)), np.float32)
     else:
-        rows = idx[equidistant_subset(v[idx], params.spacing)].astype(np.int32)
+        rows = equidistant_subset(v[idx], params.spacing).astype(np.int32)
+    n = _unit_normals(body)[idx]
+    if params.shadows and idx.size:
         scene = _body_scene(body, topology, params)
         try:
-            G = light_transport(v[rows], _unit_normals(body)[rows], positions, scene)
+            vis = light_visibility(v[idx], n, positions, scene)
         finally:
-            if scene is not None:
-                scene.close()
-    return LightSystem(positions=positions, centre=centre, rows=rows, transport=(G * scale).astype(np.float16),
-                       scale=scale, frame=i)
+            scene.close()
+    else:
+        vis = np.einsum("pld,pd->pl", positions[None].astype(np.float64) - v[idx, None], n.astype(np.float64)) > 0
+    return LightSystem(positions=positions, centre=centre, sampled=idx, rows=rows, visible=np.packbits(vis, axis=1), frame=i)
 
 
 @task(version=1, libraries=("embreex", "scipy"))
@@ -262,26 +292,25 @@ def solve_frame_lights(system: LightSystem, samples: ColorSamples, albedo: Albed
     V = len(body.vertices)
     if albedo.rgb.shape != (V, 3):
         raise InputError(f"frame {i}: the albedo covers {albedo.rgb.shape[0]} vertices, the body has {V}")
-    if system.frame != i or system.transport.shape != (len(system.rows), len(system.positions)):
-        raise InputError(f"frame {i}: the light system is frame {system.frame}'s with transport {system.transport.shape} "
-                         f"for {len(system.rows)} rows and {len(system.positions)} lights")
-    positions, L = system.positions, len(system.positions)
     idx = np.nonzero(samples.valid)[0]
+    L = len(system.positions)
+    if system.frame != i or not np.array_equal(system.sampled, idx) or system.visible.shape != (len(idx), (L + 7) // 8):
+        raise InputError(f"frame {i}: the light system is frame {system.frame}'s, for {len(system.sampled)} sampled vertices "
+                         f"and visibility {system.visible.shape}; the samples have {len(idx)} valid vertices and {L} lights")
+    positions = system.positions
     shading = np.zeros((V, 3), np.float32)
     if len(system.rows) == 0:  # nothing to estimate from: the smoothing node borrows a neighbour's lights
         return Lights(positions=positions, intensity=np.zeros((L, 3), np.float32), ambient=np.zeros(3, np.float32),
                       centre=system.centre, valid=False, residual=0.0, points=int(idx.size), active=0, frame=i), shading
-    sub = system.rows
+    vis = system.visibility()
+    v, n = body.vertices.astype(np.float32), _unit_normals(body)
+    sub = idx[system.rows]
+    G = light_transport(v[sub], n[sub], positions, None, visible=vis[system.rows])
     amb_col = samples.ao[sub].astype(np.float64) if params.ambient else None
-    x, amb, res = solve_lights(system.matrix(), albedo.rgb[sub].astype(np.float64), samples.rgb[sub], amb_col, params)
+    x, amb, res = solve_lights(G.astype(np.float64), albedo.rgb[sub].astype(np.float64), samples.rgb[sub], amb_col, params)
     on = np.nonzero(x.max(1) > 0)[0]
     if on.size:
-        scene = _body_scene(body, topology, params)
-        try:
-            shading[idx] = light_transport(body.vertices[idx].astype(np.float32), _unit_normals(body)[idx], positions[on], scene) @ x[on]
-        finally:
-            if scene is not None:
-                scene.close()
+        shading[idx] = light_transport(v[idx], n[idx], positions[on], None, visible=vis[:, on]) @ x[on]
     shading[idx] += samples.ao[idx, None] * amb[None]
     return Lights(positions=positions, intensity=x, ambient=amb, centre=system.centre, valid=True, residual=round(res, 6),
                   points=int(sub.size), active=int(on.size), frame=i), shading
