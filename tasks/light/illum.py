@@ -244,9 +244,9 @@ def _unit_normals(body: PosedSurface) -> np.ndarray:
     return (body.normals / np.maximum(np.linalg.norm(body.normals, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def _body_scene(body: PosedSurface, topology: MeshTopology, params: LightParams) -> Scene | None:
+def _body_scene(body: PosedSurface, topology: MeshTopology) -> Scene:
     v = body.vertices.astype(np.float32)
-    return Scene([Mesh(v, topology.faces, albedo=np.zeros_like(v))], threads=1) if params.shadows else None
+    return Scene([Mesh(v, topology.faces, albedo=np.zeros_like(v))], threads=1)
 
 
 @task(version=1, libraries=("embreex",))
@@ -270,13 +270,13 @@ def light_system(samples: ColorSamples, body: PosedSurface, topology: MeshTopolo
         rows = equidistant_subset(v[idx], params.spacing).astype(np.int32)
     n = _unit_normals(body)[idx]
     if params.shadows and idx.size:
-        scene = _body_scene(body, topology, params)
+        scene = _body_scene(body, topology)
         try:
             vis = light_visibility(v[idx], n, positions, scene)
         finally:
             scene.close()
     else:
-        vis = np.einsum("pld,pd->pl", positions[None].astype(np.float64) - v[idx, None], n.astype(np.float64)) > 0
+        vis = _facing(v[idx], n, positions)[1] > 0
     return LightSystem(positions=positions, centre=centre, sampled=idx, rows=rows, visible=np.packbits(vis, axis=1), frame=i)
 
 
