@@ -176,8 +176,9 @@ def estimate_albedo(samples: list[ColorSamples], topology: MeshTopology, referen
 
 class RefineParams(TaskParams):
     relaxation: float = Field(default=1.5, gt=0, lt=2, description=(
-        "over-relaxation of each round's step toward the least-squares albedo (1: plain alternating least squares; "
-        "1.5 reaches in 8 rounds what plain steps reach in about 14, measured on yoga's true body)"))
+        "over-relaxation of each round's step toward the least-squares albedo (1: plain alternating least squares). "
+        "On 30 of yoga's true-body frames, 8 rounds at 1.7 left a white-balanced saturation error of 3.1 %, 10 plain "
+        "rounds 4.1 %; 2.0 stalled at 6.7 %"))
     floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
 
 
@@ -191,14 +192,16 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
     albedo that best explains the samples b_fv = rho_v * s_fv over all frames is, channel by
     channel, rho_v = sum_f b_fv s_fv / sum_f s_fv^2; the round moves `previous` toward it by
     `relaxation`. Alternating this with the per-frame light solves lowers the same squared
-    error every round, and separates a surface's colour from the colour of the light on it,
-    which the statistical vote cannot where coloured lights shine from different sides.
+    error (every round if the steps were plain and the light solves exact least squares;
+    the over-relaxed steps and the lights' pruning can let it rise a little in a round), and separates a surface's colour from the colour of the
+    light on it, which the statistical vote cannot where coloured lights shine from
+    different sides.
 
     Images fix the albedo only up to one scale per channel: an albedo k_c rho and lights
     x / k_c render the same frames (a white balance). The refined albedo keeps the colour
     balance and brightness of `initial` (the statistical estimate: the thesis' own
     assumption): it is scaled, channel by channel, so that its median ratio to `initial`
-    over the seen vertices is 1. Vertices without a sample take the albedo of their nearest
+    over the seen vertices is 1. Vertices without a sample take the median albedo of the
     seen vertices of their statistical class (`initial`'s label: its hole filling gave the
     unseen ones theirs); a class seen nowhere takes its nearest seen mesh neighbours'. label
     and centres stay those of `initial`. Quantised to 1/65536 so that unchanged inputs give identical bytes."""
