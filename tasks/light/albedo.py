@@ -178,7 +178,7 @@ class RefineParams(TaskParams):
     relaxation: float = Field(default=1.5, gt=0, lt=2, description=(
         "over-relaxation of each round's step toward the least-squares albedo (1: plain alternating least squares). "
         "On 30 of yoga's true-body frames, 8 rounds at 1.7 left a white-balanced saturation error of 3.1 %, 10 plain "
-        "rounds 4.1 %; 2.0 stalled at 6.7 %"))
+        "rounds 4.1 %; 2.0 stalled at 6.7 %; 1.5 on 100 frames: 3.4 % after 8 rounds"))
     floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
 
 
