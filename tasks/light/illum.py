@@ -375,18 +375,32 @@ def smooth_lights(window: list[Lights], params: SmoothParams, previous: Lights |
                   valid=me.valid, residual=me.residual, points=me.points, active=int((inten.max(1) > 0).sum()), frame=me.frame)
 
 
-def dominant_direction(lights: Lights, cone_deg: float = 25.0) -> np.ndarray:
-    """(3,) unit direction from the centre toward the strongest light: the intensity-weighted
-    mean direction of the active candidates within `cone_deg` of the brightest (a light the
-    solver split between neighbouring candidates counts as one). Zero vector when dark."""
+def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+    """The active candidates grouped into lights (a light the solver split between
+    neighbouring candidates counts as one): the brightest left and every active candidate
+    within `cone_deg` of it form a group, until none is left. Returns the groups' unit
+    directions (G, 3) float32 from the centre (the luminance-weighted mean) and their
+    luminances (G,) float32, brightest group first; empty when dark."""
     lum = lights.intensity @ LUMA
-    if lum.max() <= 0:
-        return np.zeros(3, np.float32)
     d = lights.directions()
-    k = int(np.argmax(lum))
-    near = (d @ d[k] > np.cos(np.radians(cone_deg))) & (lum > 0)
-    m = (d[near] * lum[near, None]).sum(0)
-    return (m / np.linalg.norm(m)).astype(np.float32)
+    left = lum > 0
+    dirs, power = [], []
+    while left.any():
+        k = int(np.argmax(np.where(left, lum, -np.inf)))
+        near = left & (d @ d[k] > np.cos(np.radians(cone_deg)))
+        m = (d[near] * lum[near, None]).sum(0)
+        dirs.append(m / np.linalg.norm(m))
+        power.append(lum[near].sum())
+        left &= ~near
+    return np.asarray(dirs, np.float32).reshape(-1, 3), np.asarray(power, np.float32)
+
+
+def dominant_direction(lights: Lights, cone_deg: float = 25.0) -> np.ndarray:
+    """(3,) unit direction from the centre toward the strongest light: the direction of the
+    first of light_groups (the intensity-weighted mean direction of the active candidates
+    within `cone_deg` of the brightest). Zero vector when dark."""
+    dirs, _ = light_groups(lights, cone_deg)
+    return dirs[0] if len(dirs) else np.zeros(3, np.float32)
 
 
 class ChooseParams(TaskParams):

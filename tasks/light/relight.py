@@ -14,7 +14,7 @@ from schemas.params import TaskParams
 from schemas.task import task
 from tasks.camera import Camera
 from tasks.light.albedo import Albedo
-from tasks.light.illum import LUMA, Lights
+from tasks.light.illum import LUMA, Lights, light_groups
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, check_surface
 from tasks.metrics import psnr
 from tasks.render.color import linear_to_srgb8
@@ -138,24 +138,13 @@ def matched_lights_error_deg(lights: Lights, positions: np.ndarray, intensity: n
     light, which is ill-posed where two lights shine about equally bright): the mean of
     (a) over the true lights (K, 3 positions, K, 3 intensities), weighted by the luminous
     irradiance each gives the body's centre, the angle to the nearest recovered light, and
-    (b) over the recovered lights (the active candidates grouped within `cone_deg` of the
-    brightest left) with at least `min_share` of the recovered luminance, weighted by it, the
-    angle to the nearest true light. 180 when nothing was recovered."""
-    lum = (lights.intensity @ LUMA).astype(np.float64)
-    if lum.max() <= 0:
+    (b) over the recovered lights (light_groups within `cone_deg`) with at least `min_share`
+    of the recovered luminance, weighted by it, the angle to the nearest true light. 180 when
+    nothing was recovered."""
+    rec, power = light_groups(lights, cone_deg)
+    if len(rec) == 0:
         return 180.0
-    # a light the solver split over neighbouring candidates counts as one (as in dominant_direction)
-    dirs = lights.directions().astype(np.float64)
-    left = list(np.argsort(-lum, kind="stable")[: int((lum > 0).sum())])
-    rec, power = [], []
-    while left:
-        k = left[0]
-        near = [j for j in left if dirs[j] @ dirs[k] > np.cos(np.radians(cone_deg))]
-        m = (dirs[near] * lum[near, None]).sum(0)
-        rec.append(m / np.linalg.norm(m))
-        power.append(lum[near].sum())
-        left = [j for j in left if j not in near]
-    rec, power = np.array(rec), np.array(power)
+    rec, power = rec.astype(np.float64), power.astype(np.float64)
     strong = power >= min_share * power.sum()
     rec, u = rec[strong], power[strong] / power[strong].sum()
     d = np.asarray(positions, np.float64) - lights.centre.astype(np.float64)[None]
