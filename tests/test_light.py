@@ -12,16 +12,15 @@ from tasks.light.albedo import AlbedoParams, RefineParams, estimate_albedo, grow
 from tasks.light.illum import (
     LightParams,
     Lights,
-    SmoothParams,
     dominant_direction,
     estimate_lights,
     golden_hemisphere,
     light_system,
     light_transport,
-    smooth_lights,
     solve_frame_lights,
 )
 from tasks.light.relight import RelightParams, relight_frame, true_dominant
+from tasks.light.smooth import SmoothParams, merge_lights, smooth_lights
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
 from tasks.metrics import hsv_errors, light_direction_error_deg
 from tasks.render.color import linear_to_srgb
@@ -382,6 +381,48 @@ def test_smoothing_averages_valid_neighbours_and_borrows_when_blind():
     assert not dark.valid and np.allclose(dark.intensity[0], 2.0)  # nothing valid near: the previous frame's lights
     with pytest.raises(InputError, match="must hold frame 4"):
         smooth_lights([_lights(0)], SmoothParams(frame=4))
+
+
+def _cap(centre: np.ndarray, pole: np.ndarray, count: int = 400) -> np.ndarray:
+    return (centre[None] + 3.0 * golden_hemisphere(count, pole, 150.0)).astype(np.float32)
+
+
+def test_merging_keeps_a_split_light_whole_where_pruning_dropped_it():
+    centre = np.array([0, 0, 1.0], np.float32)
+    pos = _cap(centre, np.array([0, -1.0, 0]))
+    d = (pos - centre) / 3.0
+    key = int(np.argmax(d @ np.array([0.6, -0.6, 0.53])))
+    # a weak fill from the other side, split by the solve over the candidates within 9 deg of
+    # it (all within 18 deg of each other) at 0.4 % of the luminous intensity each (below
+    # min_share 0.5 %), more than 1 % together
+    fill_dir = np.array([-0.7, -0.5, 0.5]) / np.linalg.norm([-0.7, -0.5, 0.5])
+    fill = np.nonzero(d @ fill_dir > np.cos(np.radians(9.0)))[0]
+    assert len(fill) >= 3
+    inten = np.zeros((len(pos), 3), np.float32)
+    inten[key] = 1.0
+    inten[fill] = 0.004
+    raw = Lights(positions=pos, intensity=inten, ambient=np.zeros(3, np.float32), centre=centre, valid=True,
+                 residual=0.0, points=10, active=1 + len(fill), frame=0)
+    pruned = smooth_lights([raw], SmoothParams(frame=0, merge_deg=0))
+    merged = smooth_lights([raw], SmoothParams(frame=0))
+    assert pruned.active == 1  # the fill is gone
+    assert merged.active == 2 and np.allclose(merged.intensity.sum(0), inten.sum(0), atol=1e-4)
+    assert np.array_equal(merged.positions[key], pos[key]) and merged.intensity[key, 0] == pytest.approx(1.0)
+    f = int(np.argmax(merged.intensity[:, 0] * (np.arange(len(pos)) != key)))
+    got = (merged.positions[f] - centre) / np.linalg.norm(merged.positions[f] - centre)
+    assert np.degrees(np.arccos(np.clip(got @ fill_dir, -1, 1))) < 4.0  # at the pieces' mean, between candidates
+    assert np.linalg.norm(merged.positions[f] - centre) == pytest.approx(3.0, abs=1e-4)
+    assert np.array_equal(smooth_lights([raw], SmoothParams(frame=0)).positions, merged.positions)  # deterministic
+
+
+def test_merge_lights_leaves_lights_apart_alone_and_names_bad_shapes():
+    centre = np.zeros(3, np.float32)
+    pos = np.array([[3.0, 0, 0], [0, 3.0, 0], [0, 0, 3.0]], np.float32)
+    inten = np.array([[1, 0.5, 0.2], [0.1, 0.1, 0.1], [0, 0, 0]], np.float32)
+    p2, i2 = merge_lights(pos, centre, inten, 20.0)
+    assert np.array_equal(p2, pos) and np.allclose(i2, inten)
+    with pytest.raises(InputError, match=r"both be \(L, 3\)"):
+        merge_lights(pos, centre, inten[:2], 20.0)
 
 
 def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_only_what_changed(tmp_path):

@@ -17,10 +17,10 @@ from flows.stages import Context
 from flows.stages.body import floor_of
 from schemas.errors import InputError
 from tasks.light.albedo import Albedo, AlbedoParams, RefineParams, estimate_albedo, refine_albedo
-from tasks.light.illum import (ChooseParams, LightParams, Lights, SmoothParams, choose_albedo, light_system, smooth_lights,
-                               solve_frame_lights)
+from tasks.light.illum import ChooseParams, LightParams, Lights, choose_albedo, light_system, solve_frame_lights
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
+from tasks.light.smooth import SmoothParams, smooth_lights
 
 STAGE = "light"
 

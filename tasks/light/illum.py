@@ -56,11 +56,11 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 @dataclass(frozen=True)
 class Lights:
-    """A frame's illumination: positions (L, 3) float32 [m] world of the candidate point
-    lights, intensity (L, 3) float32 linear RGB [W/sr] (0: inactive), ambient (3,) float32
+    """A frame's illumination: positions (L, 3) float32 [m] world of the point lights (the
+    candidates; a light merged by the temporal filter sits at its group's mean direction), intensity (L, 3) float32 linear RGB [W/sr] (0: inactive), ambient (3,) float32
     ambient radiance factor; centre (3,) float32 [m] the body centre the hemisphere is built
     about; valid: the frame had samples to estimate from (else the lights are borrowed, see
-    smooth_lights); residual: RMS of Ax - b over the samples (linear units); points: rows of
+    tasks/light/smooth.py); residual: RMS of Ax - b over the samples (linear units); points: rows of
     the system; active: lights with nonzero intensity; frame: the frame index."""
 
     positions: np.ndarray
@@ -324,74 +324,31 @@ def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, t
     return solve_frame_lights(system, samples, albedo, body, topology, params)
 
 
-class SmoothParams(TaskParams):
-    frame: int = Field(ge=0)
-    fps: float = Field(default=25.0, gt=0, description="the sequence's frame rate")
-    sigma_s: float = Field(default=0.06, gt=0, description="Gaussian std. dev. of the temporal filter [s] (1.5 frames at 25 fps)")
-    min_share: float = Field(default=0.005, ge=0, lt=1, description=(
-        "after filtering, drop lights below this share of the luminous intensity (neighbouring frames put a light on "
-        "neighbouring candidates); the rest keep theirs (rescaling them would move a weak front light's energy into a "
-        "strong back light)"))
-
-
-def rebin(src: Lights, dst_dirs: np.ndarray) -> np.ndarray:
-    """src's intensities (L, 3) moved onto the nearest of the directions dst_dirs (L', 3)."""
-    out = np.zeros((len(dst_dirs), 3), np.float64)
-    on = np.nonzero(src.intensity.max(1) > 0)[0]
-    if on.size:
-        j = np.argmax(src.directions()[on] @ dst_dirs.T, axis=1)
-        np.add.at(out, j, src.intensity[on])
-    return out
-
-
-@task(version=1)
-def smooth_lights(window: list[Lights], params: SmoothParams, previous: Lights | None = None) -> Lights:
-    """Temporal filtering of the light intensities (§5.3): the Gaussian-weighted mean of the
-    valid frames in `window` (frames around params.frame, itself included), each one's lights
-    moved onto this frame's candidates by direction (the hemisphere follows the camera and the
-    body). A frame with no valid frame in its window takes `previous` (the smoothed lights of
-    the frame before), and is marked valid = False."""
-    me = [w for w in window if w.frame == params.frame]
-    if len(me) != 1:
-        raise InputError(f"smooth_lights: the window must hold frame {params.frame} once, got frames {[w.frame for w in window]}")
-    me = me[0]
-    dirs = me.directions()
-    valid = [w for w in window if w.valid]
-    if not valid:
-        if previous is None:
-            return me
-        return Lights(positions=me.positions, intensity=rebin(previous, dirs).astype(np.float32), ambient=previous.ambient,
-                      centre=me.centre, valid=False, residual=0.0, points=me.points, active=previous.active, frame=me.frame)
-    sigma = params.sigma_s * params.fps  # [frames]
-    wts = np.array([np.exp(-0.5 * ((w.frame - params.frame) / sigma) ** 2) for w in valid])
-    wts /= wts.sum()
-    inten = sum(wt * rebin(w, dirs) for wt, w in zip(wts, valid))
-    amb = sum(wt * w.ambient.astype(np.float64) for wt, w in zip(wts, valid))
-    lum = inten @ LUMA.astype(np.float64)
-    if lum.sum() > 0:
-        inten[lum < params.min_share * lum.sum()] = 0.0
-    inten = np.round(inten, 5).astype(np.float32)
-    return Lights(positions=me.positions, intensity=inten, ambient=np.round(amb, 6).astype(np.float32), centre=me.centre,
-                  valid=me.valid, residual=me.residual, points=me.points, active=int((inten.max(1) > 0).sum()), frame=me.frame)
+def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
+    """Greedy cone grouping of lights: the brightest left (luminance lum (L,) > 0) and every
+    light left within `cone_deg` of it (unit directions dirs (L, 3)) form a group, until none
+    is left. Yields (head, members): the group's brightest index and its (L,) bool mask."""
+    left = lum > 0
+    c = np.cos(np.radians(cone_deg))
+    while left.any():
+        k = int(np.argmax(np.where(left, lum, -np.inf)))
+        near = left & (dirs @ dirs[k] > c)
+        left &= ~near
+        yield k, near
 
 
 def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
     """The active candidates grouped into lights (a light the solver split between
-    neighbouring candidates counts as one): the brightest left and every active candidate
-    within `cone_deg` of it form a group, until none is left. Returns the groups' unit
+    neighbouring candidates counts as one): see `grouped`. Returns the groups' unit
     directions (G, 3) float32 from the centre (the luminance-weighted mean) and their
     luminances (G,) float32, brightest group first; empty when dark."""
     lum = lights.intensity @ LUMA
     d = lights.directions()
-    left = lum > 0
     dirs, power = [], []
-    while left.any():
-        k = int(np.argmax(np.where(left, lum, -np.inf)))
-        near = left & (d @ d[k] > np.cos(np.radians(cone_deg)))
+    for _, near in grouped(lum, d, cone_deg):
         m = (d[near] * lum[near, None]).sum(0)
         dirs.append(m / np.linalg.norm(m))
         power.append(lum[near].sum())
-        left &= ~near
     return np.asarray(dirs, np.float32).reshape(-1, 3), np.asarray(power, np.float32)
 
 
