@@ -421,6 +421,8 @@ def test_merge_lights_leaves_lights_apart_alone_and_names_bad_shapes():
     inten = np.array([[1, 0.5, 0.2], [0.1, 0.1, 0.1], [0, 0, 0]], np.float32)
     p2, i2 = merge_lights(pos, centre, inten, 20.0)
     assert np.array_equal(p2, pos) and np.allclose(i2, inten)
+    alone, _ = merge_lights(pos, centre, inten, 0.0)  # a cone of 0 deg: every light its own group
+    assert np.array_equal(alone, pos)
     with pytest.raises(InputError, match=r"both be \(L, 3\)"):
         merge_lights(pos, centre, inten[:2], 20.0)
 

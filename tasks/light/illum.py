@@ -57,11 +57,12 @@ LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 @dataclass(frozen=True)
 class Lights:
     """A frame's illumination: positions (L, 3) float32 [m] world of the point lights (the
-    candidates; a light merged by the temporal filter sits at its group's mean direction), intensity (L, 3) float32 linear RGB [W/sr] (0: inactive), ambient (3,) float32
-    ambient radiance factor; centre (3,) float32 [m] the body centre the hemisphere is built
-    about; valid: the frame had samples to estimate from (else the lights are borrowed, see
-    tasks/light/smooth.py); residual: RMS of Ax - b over the samples (linear units); points: rows of
-    the system; active: lights with nonzero intensity; frame: the frame index."""
+    candidates; a light merged by the temporal filter sits at its group's mean direction),
+    intensity (L, 3) float32 linear RGB [W/sr] (0: inactive), ambient (3,) float32 ambient
+    radiance factor; centre (3,) float32 [m] the body centre the hemisphere is built about;
+    valid: the frame had samples to estimate from (else the lights are borrowed, see
+    tasks/light/smooth.py); residual: RMS of Ax - b over the samples (linear units); points:
+    rows of the system; active: lights with nonzero intensity; frame: the frame index."""
 
     positions: np.ndarray
     intensity: np.ndarray
@@ -333,6 +334,7 @@ def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
     while left.any():
         k = int(np.argmax(np.where(left, lum, -np.inf)))
         near = left & (dirs @ dirs[k] > c)
+        near[k] = True  # itself, whatever the rounding (a cone of 0 deg groups a light alone)
         left &= ~near
         yield k, near
 
