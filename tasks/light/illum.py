@@ -328,7 +328,8 @@ def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, t
 def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
     """Greedy cone grouping of lights: the brightest left (luminance lum (L,) > 0) and every
     light left within `cone_deg` of it (unit directions dirs (L, 3)) form a group, until none
-    is left. Yields (head, members): the group's brightest index and its (L,) bool mask."""
+    is left. Yields (head, members, direction): the group's brightest index, its (L,) bool
+    mask and its luminance-weighted mean unit direction (3,)."""
     left = lum > 0
     c = np.cos(np.radians(cone_deg))
     while left.any():
@@ -336,7 +337,8 @@ def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
         near = left & (dirs @ dirs[k] > c)
         near[k] = True  # itself, whatever the rounding (a cone of 0 deg groups a light alone)
         left &= ~near
-        yield k, near
+        m = (dirs[near] * lum[near, None]).sum(0)
+        yield k, near, m / np.linalg.norm(m)
 
 
 def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
@@ -347,9 +349,8 @@ def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np
     lum = lights.intensity @ LUMA
     d = lights.directions()
     dirs, power = [], []
-    for _, near in grouped(lum, d, cone_deg):
-        m = (d[near] * lum[near, None]).sum(0)
-        dirs.append(m / np.linalg.norm(m))
+    for _, near, mean in grouped(lum, d, cone_deg):
+        dirs.append(mean)
         power.append(lum[near].sum())
     return np.asarray(dirs, np.float32).reshape(-1, 3), np.asarray(power, np.float32)
 

@@ -69,11 +69,10 @@ def merge_lights(positions: np.ndarray, centre: np.ndarray, intensity: np.ndarra
     lum = inten @ LUMA.astype(np.float64)
     out = np.zeros_like(inten)
     moved = np.zeros(len(pos), bool)
-    for k, near in grouped(lum, dirs, cone_deg):
+    for k, near, mean in grouped(lum, dirs, cone_deg):
         out[k] = inten[near].sum(0)
         if near.sum() > 1:
-            m = (dirs[near] * lum[near, None]).sum(0)
-            pos[k] = c + m / np.linalg.norm(m) * r[k]
+            pos[k] = c + mean * r[k]
             moved[k] = True
     res = np.asarray(positions, np.float32).copy()
     res[moved] = pos[moved].astype(np.float32)
