@@ -302,10 +302,12 @@ def edit_pose(
     joint: Annotated[list[str] | None, typer.Option("--joint", help="a joint to pin at this frame (repeat with --rot for several)")] = None,
     rot: Annotated[list[str] | None, typer.Option("--rot", help="x,y,z rotation vector [rad] of the --joint before it (anny local-ref axes)")] = None,
     root_rotation: Annotated[str | None, typer.Option("--root-rotation", help="x,y,z: the body's global orientation, skipping the automatic turn search")] = None,
+    carry: Annotated[bool | None, typer.Option("--carry/--local", help="per-joint corrections: the tracking goes on from the corrected pose (a failure that lasts), or only the frames near it change (the default)")] = None,
     sequences: SeqDirOpt = None,
 ) -> None:
     """Set a pose keyframe: an initial pose (--preset) or per-joint corrections (--joint/--rot)
-    that pin those joints at this frame and steer the frames leading to it.
+    that pin those joints at this frame and steer the frames within the body's guide_span_s
+    (0.5 s) on either side; with --carry the tracking also goes on from the corrected pose.
 
     Example: [bold]reclothe edit pose yoga --frame 0 --preset mountain[/]  ·  [bold]reclothe edit pose taiji --frame 80 --joint lowerarm01.L --rot 0,0,1.2[/]
     """
@@ -323,7 +325,8 @@ def edit_pose(
         merged.update({j: _parse_vec(r, f"--rot for {j}") for j, r in zip(joints, rots)})
         try:
             edit = PoseKeyframe(frame=frame, preset=preset or (old.preset if old else None), joints=merged,
-                                root_rotation=_parse_vec(root_rotation, "--root-rotation") if root_rotation else (old.root_rotation if old else None))
+                                root_rotation=_parse_vec(root_rotation, "--root-rotation") if root_rotation else (old.root_rotation if old else None),
+                                carry=carry if carry is not None else (old.carry if old else False))
             keyframe_rotvecs(edit)
         except ValueError as exc:
             _fail(str(exc), 2)

@@ -32,13 +32,19 @@ class _Model(BaseModel):
 
 
 class PoseKeyframe(_Model):
-    """A pose the user fixes at one frame: a named preset and/or per-joint rotation vectors (rad)."""
+    """A pose the user fixes at one frame: a named preset and/or per-joint rotation vectors (rad).
+    With a preset it is an initial pose the tracking starts from; without, a correction of the
+    named joints that steers the frames near it (BodySpec.guide_span_s), or with `carry`, one
+    the tracking also goes on from."""
 
     frame: int = Field(ge=0)
     preset: str | None = None
     joints: dict[str, Vec3] = Field(default_factory=dict)
     root_translation: Vec3 | None = None
     root_rotation: Vec3 | None = None
+    carry: bool = Field(default=False, description=(
+        "without a preset: the tracking goes on from the corrected pose (for a failure that lasts), not only the "
+        "frames near it"))
 
     @model_validator(mode="after")
     def _not_empty(self) -> "PoseKeyframe":

@@ -131,6 +131,9 @@ class BodySpec(_Model):
         "also fit each frame's body keypoints, found by a learned 2D/3D pose detector (BlazePose): they tell a limb "
         "in front from one behind and the body's front from its back, which a silhouette cannot; false: silhouettes "
         "alone, as the thesis"))
+    guide_span_s: float = Field(default=0.5, ge=0, description=(
+        "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
+        "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))
 
 
 class LightSpec(_Model):

@@ -515,6 +515,58 @@ def test_a_guide_keyframe_pins_its_joint(rig):
         fit_pose(rig, mask, cam, prev, PoseFitParams(frame=2, energy=EnergyParams(fit_height=240)), key)
 
 
+def test_steering_takes_the_nearest_keyframe_within_the_span():
+    from flows.stages.body import steering
+    from tasks.body.retouch import steer_weight
+
+    chain = [5, 6, 7, 8, 9, 10, 11]
+    assert steering(chain, {7, 10}, 1) == {6: 7, 7: 7, 8: 7, 9: 10, 10: 10, 11: 10}
+    assert steering(chain, {8}, 1) == {7: 8, 8: 8, 9: 8}
+    assert steering(chain, {6}, 3) == {6: 6, 7: 6, 8: 6, 9: 6}  # never the chain's initial pose (5)
+    assert steering(chain, {7, 9}, 2) == {6: 7, 7: 7, 8: 9, 9: 9, 10: 9, 11: 9}  # a tie goes to the one further on
+    assert steering(chain, {5, 42}, 2) == {} and steering([3, 2, 1], {2}, 0) == {2: 2}
+    with pytest.raises(InputError, match="span -1"):
+        steering(chain, {7}, -1)
+    assert [steer_weight(g, 2) for g in range(4)] == pytest.approx([1, 2 / 3, 1 / 3, 0])
+    with pytest.raises(InputError, match="gap -1"):
+        steer_weight(-1, 2)
+
+
+def test_refit_moves_the_keyframes_joints_by_its_correction(rig):
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams
+    from tasks.body.retouch import POLISH, RefitParams, refit_pose
+
+    cam = _camera()
+    r = np.zeros((J, 3), np.float32)
+    key = PoseKeyframe(frame=3, joints={"head": (0.4, 0.0, 0.0)})
+
+    def fit_of(frame: int, head: float = 0.0):
+        rv = r.copy()
+        rv[INDEX["head"], 0] = head
+        return PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=rv, frame=frame, energy=0, e_s=0, e_t=0, e_i=0, iou=1.0,
+                       evaluations=0, seconds=0.0)
+
+    def refit(frame: int, span: int = 2, guide: PoseKeyframe = key, keyed=None, head: float = 0.0):
+        mask = _truth_mask(rig, cam, frame, np.zeros(3), r)
+        fit = PoseFitParams(frame=frame, energy=EnergyParams(fit_height=240), guide_frame=3, block_evals=8, **POLISH)
+        return refit_pose(rig, mask, cam, fit_of(frame, head), keyed or fit_of(3), guide, RefitParams(fit=fit, span=span))
+
+    at = refit(3)
+    assert np.allclose(at.rotvecs[INDEX["head"]], (0.4, 0, 0), atol=1e-6)  # pinned at the keyframe
+    near = refit(2)
+    assert 0.1 < near.rotvecs[INDEX["head"], 0] < 0.4  # two thirds of the correction, the data pulling back
+    assert np.abs(np.delete(near.rotvecs, INDEX["head"], 0)).max() < 0.1  # the rest stays near the track
+    # the correction is an offset: where the track had turned the head 0.3 at the keyframe, it is 0.1 here
+    small = refit(2, keyed=fit_of(3, 0.3))
+    assert small.rotvecs[INDEX["head"], 0] < near.rotvecs[INDEX["head"], 0] - 0.03
+    with pytest.raises(InputError, match="beyond its span of 2"):
+        refit(0)
+    with pytest.raises(InputError, match="keyframe is at frame 4, expected frame 3"):
+        refit(2, guide=PoseKeyframe(frame=4, joints={"head": (0.4, 0.0, 0.0)}))
+    with pytest.raises(InputError, match="keyed fit is of frame 2"):
+        refit(2, keyed=fit_of(2))
+
+
 def test_bvh_round_trip_and_gltf(rig):
     from tasks.body.export import animated_gltf, motion_bvh
     from tasks.body.rig import Poser
@@ -584,11 +636,27 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     edited = anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}}\n"
     _, statuses = plan(_seq(tmp_path, edited), store)
     stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
-    assert {"body/pose/000001", "body/pose/000002"} <= stale
+    # it refits frames 1 and 2 (0.5 s at 1 fps: one frame on either side) from the automatic track, which stays cached
+    assert {"body/refit/000001", "body/refit/000002", "body/mesh/000001", "body/mesh/000002"} <= stale
+    assert not stale & {"body/pose/000001", "body/pose/000002", "body/mesh/unsteered/000001", "body/mesh/unsteered/000002"}
     assert not stale & {"body/pose/000003", "body/pose/000004", "body/pose/000005", "body/shape", "body/rig"}
     assert not [s for s in stale if s.startswith("body/keypoints")]  # they depend on the frame alone
     ctx2, _, m2 = _run(_seq(tmp_path, edited), store)
-    assert np.allclose(ctx2.read(ctx2.outputs["body"]["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
+    o2 = ctx2.outputs["body"]
+    assert o2["fits"][1].node == "body/refit/000001" and o2["fits"][3].node == "body/pose/000003"
+    assert np.allclose(ctx2.read(o2["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
+    assert o2["unsteered"][1].node == "body/mesh/unsteered/000001" and o2["unsteered"][0] == o2["bodies"][0]
+    # the albedo rounds read the unsteered bodies' samples; the edited frames' own lights the refitted ones'
+    ctxp, _ = plan(_seq(tmp_path, edited), store)
+    nodes = ctxp.graph.nodes
+    first = [r.node for r in nodes["light/albedo/0"].inputs["samples"]]
+    assert first[:4] == ["light/samples/000000", "light/samples/unsteered/000001", "light/samples/unsteered/000002", "light/samples/000003"]
+    assert nodes["light/raw/000001"].inputs["samples"].node == "light/samples/000001"
+    assert nodes["light/raw/0/000001"].inputs["samples"].node == "light/samples/unsteered/000001"
+    # with `carry` the tracking goes on from the corrected pose: frame 2 is tracked from it, then refitted
+    _, statuses = plan(_seq(tmp_path, anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}, carry: true}\n"), store)
+    stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
+    assert "body/pose/000002" in stale and "body/pose/000001" not in stale
     assert m2["pose_edits"] == 1
     # `status` flags diverged fits (here: all, with the threshold raised above any IoU)
     import flows.stages.body as stage

@@ -1,5 +1,6 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
-chains from every initial pose, forward and backward, guided by per-joint keyframes."""
+chains from every initial pose, forward and backward -> the frames near a per-joint keyframe
+refitted towards it (tasks/body/retouch.py)."""
 
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ from tasks.body.fit import (
 )
 from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
 from tasks.body.keypoints import Keypoints
+from tasks.body.retouch import POLISH, RefitParams, refit_pose
 from tasks.body.rig import Rig, RigParams
 from tasks.camera import Camera
 
@@ -75,6 +77,25 @@ def pose_chains(frames: list[int], anchors: list[int]) -> list[list[int]]:
         ahead = [f for f in frames if k < f <= hi]
         chains += [c for c in ([k, *back], [k, *ahead]) if len(c) > 1]
     return chains
+
+
+def steering(chain: list[int], keys: set[int], span: int) -> dict[int, int]:
+    """{frame: the per-joint keyframe that steers it} along `chain`: every frame within `span`
+    chain steps of a keyframe in `keys` (the keyframe included), taking the nearest one (the
+    one further along the chain on a tie); the chain's first frame (its initial pose) never.
+
+    >>> steering([5, 6, 7, 8, 9, 10, 11], {7, 10}, 1)
+    {6: 7, 7: 7, 8: 7, 9: 10, 10: 10, 11: 10}
+    """
+    if span < 0:
+        raise InputError(f"steering: span {span}, expected >= 0 frames")
+    at = [i for i, f in enumerate(chain) if i > 0 and f in keys]
+    out: dict[int, int] = {}
+    for i in range(1, len(chain)):
+        near = [(abs(k - i), -k) for k in at if abs(k - i) <= span]
+        if near:
+            out[chain[i]] = chain[-min(near)[1]]
+    return out
 
 
 def shape_frames(frames: list[int], ref: int, fps: float, views: int, gap_s: float, step_s: float) -> tuple[list[int], list[int]]:
@@ -168,20 +189,37 @@ def build(ctx: Context) -> bool:
                             inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame], **kp(a.frame)},
                             edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, method=method, guide_frame=a.frame), frame=a.frame))
         fits[a.frame] = Out(node.id)
+    span = int(spec.guide_span_s * float(ing.get("fps") or 25.0) + 0.5)  # [frames]
+    carried = {f for f, e in guides.items() if e.carry}
+
+    def refit(f: int, track: Out, keyed: Out, g: int) -> Out:
+        node = ctx.add(Node(
+            f"body/refit/{f:06d}", refit_pose, STAGE,
+            inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "track": track, "keyed": keyed, **kp(f)},
+            edits={"guide": guides[g]},
+            params=RefitParams(fit=PoseFitParams(frame=f, energy=energy, method=method, guide_frame=g, **POLISH), span=span), frame=f,
+        ))
+        return Out(node.id)
+
+    tracked: dict[int, Out] = {}  # the automatic track's fits
+    steers: dict[int, int] = {}  # {frame: the keyframe that steers it}
     for chain in pose_chains(indices, [a.frame for a in anchors]):
-        forward = len(chain) < 2 or chain[1] > chain[0]
+        steer = steering(chain, set(guides), span)
+        steers.update(steer)
         prev = fits[chain[0]]
         for f in chain[1:]:
-            # the next per-joint keyframe along this chain (this frame included) steers it
-            ahead = [g for g in guides if (f <= g if forward else g <= f) and g in chain]
-            g = (min(ahead) if forward else max(ahead)) if ahead else None
             node = ctx.add(Node(
                 f"body/pose/{f:06d}", fit_pose, STAGE,
                 inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": prev, **kp(f)},
-                edits={"guide": guides[g]} if g is not None else {},
-                params=PoseFitParams(frame=f, energy=energy, method=method, guide_frame=g), frame=f,
+                params=PoseFitParams(frame=f, energy=energy, method=method), frame=f,
             ))
-            fits[f] = prev = Out(node.id)
+            fits[f] = prev = tracked[f] = Out(node.id)
+            if f in carried:  # the tracking goes on from the corrected pose
+                fits[f] = prev = refit(f, tracked[f], tracked[f], f)
+    for f, g in sorted(steers.items()):  # every keyframe's frames are tracked by now
+        if f not in carried:
+            fits[f] = refit(f, tracked[f], tracked[g], g)
+    tracked = {f: tracked[f] for f in steers}
     bodies: dict[int, Out] = {}
     sils: dict[int, Out] = {}
     for f in indices:
@@ -191,7 +229,13 @@ def build(ctx: Context) -> bool:
         s = ctx.add(Node(f"body/silhouette/{f:06d}", body_silhouette, STAGE,
                          inputs={"body": bodies[f], "rig": Out(rig.id), "camera": camera}, params=SilhouetteParams(frame=f), frame=f))
         sils[f] = Out(s.id)
+    unsteered = dict(bodies)
+    for f, track in sorted(tracked.items()):
+        b = ctx.add(Node(f"body/mesh/unsteered/{f:06d}", posed_body, STAGE, inputs={"rig": Out(rig.id), "fit": track},
+                         params=PosedBodyParams(frame=f), frame=f))
+        unsteered[f] = Out(b.id)
     ctx.outputs[STAGE] = {"shape": Out(shape.id), "rig": Out(rig.id), "fits": fits, "bodies": bodies, "silhouettes": sils,
+                          "unsteered": unsteered,
                           "anchors": [a.frame for a in anchors], "guides": sorted(guides), "reference": ref.frame, "keypoints": kps}
     return True
 

@@ -25,18 +25,21 @@ from tasks.light.smooth import SmoothParams, smooth_lights
 STAGE = "light"
 
 
-def geometry(ctx: Context, which: str) -> tuple[dict[int, Out], Out] | str:
-    """(per-frame posed surfaces, the node whose `faces` is the topology) or why there are none."""
+def geometry(ctx: Context, which: str) -> tuple[dict[int, Out], Out, dict[int, Out]] | str:
+    """(per-frame posed surfaces, the node whose `faces` is the topology, the surfaces the
+    albedo is estimated on) or why there are none. The albedo's are the fitted ones except in
+    the frames a per-joint pose keyframe steers, where they are the automatic track's: a local
+    correction then leaves the albedo, and so every other frame's lights, as they were."""
     if which == "truth":
         synth = ctx.outputs.get("synth")
         if synth is None:
             raise InputError(f"sequence {ctx.seq.name!r}: light.geometry 'truth' needs a synthetic sequence")
-        return synth["bodies"], synth["rest"]
+        return synth["bodies"], synth["rest"], synth["bodies"]
     body = ctx.outputs.get("body")
     if body is None:
         why = ctx.blocked.get("body", "the body stage has not been built")
         return f"the lighting needs the fitted body: {why}"
-    return body["bodies"], body["rig"]
+    return body["bodies"], body["rig"], body["unsteered"]
 
 
 def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
@@ -44,7 +47,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     geo = geometry(ctx, which)
     if isinstance(geo, str):
         return geo
-    bodies, topo = geo
+    bodies, topo, stable = geo
     ing = ctx.outputs["ingest"]
     masks: dict[int, Out] = ctx.outputs["segment"]["masks"]
     indices = [f for f in ing["indices"] if f in bodies and f in masks]
@@ -54,38 +57,45 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     floor = floor_of(ctx)
     tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
     samples: dict[int, Out] = {}
-    for f in indices:
-        n = ctx.add(Node(f"light/{tag}samples/{f:06d}", sample_colors, STAGE,
-                         inputs={"frame": ing["frames"][f], "mask": masks[f], "body": bodies[f], "topology": topo, "camera": camera},
-                         params=SampleParams(frame=f, floor=floor), frame=f))
-        samples[f] = Out(n.id)
     systems: dict[int, Out] = {}
+    # the albedo rounds' own: the same nodes except where a per-joint pose keyframe steers the body
+    a_samples: dict[int, Out] = {}
+    a_systems: dict[int, Out] = {}
     for f in indices:
-        n = ctx.add(Node(f"light/{tag}system/{f:06d}", light_system, STAGE,
-                         inputs={"samples": samples[f], "body": bodies[f], "topology": topo, "camera": camera},
-                         params=LightParams(frame=f, floor=floor), frame=f))
-        systems[f] = Out(n.id)
+        for name, body, smp, sys_ in (("", bodies[f], samples, systems), ("unsteered/", stable[f], a_samples, a_systems)):
+            if name and stable[f] == bodies[f]:
+                a_samples[f], a_systems[f] = samples[f], systems[f]
+                continue
+            n = ctx.add(Node(f"light/{tag}samples/{name}{f:06d}", sample_colors, STAGE,
+                             inputs={"frame": ing["frames"][f], "mask": masks[f], "body": body, "topology": topo, "camera": camera},
+                             params=SampleParams(frame=f, floor=floor), frame=f))
+            smp[f] = Out(n.id)
+            n = ctx.add(Node(f"light/{tag}system/{name}{f:06d}", light_system, STAGE,
+                             inputs={"samples": smp[f], "body": body, "topology": topo, "camera": camera},
+                             params=LightParams(frame=f, floor=floor), frame=f))
+            sys_[f] = Out(n.id)
 
-    def solve(tag_r: str, albedo: Out) -> dict[int, Out]:
+    def solve(tag_r: str, albedo: Out, final: bool = False) -> dict[int, Out]:
         raw: dict[int, Out] = {}
+        smp, sys_, geo_ = (samples, systems, bodies) if final else (a_samples, a_systems, stable)
         for f in indices:
             n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
-                             inputs={"system": systems[f], "samples": samples[f], "albedo": albedo, "body": bodies[f], "topology": topo},
+                             inputs={"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo},
                              params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
             raw[f] = Out(n.id, "lights")
         return raw
 
     # round 0: the thesis' statistical albedo; then rounds of alternating least squares
     first = ctx.add(Node(f"light/{tag}albedo/0", estimate_albedo, STAGE,
-                         inputs={"samples": [samples[f] for f in indices], "topology": topo, "reference": bodies[indices[0]]},
+                         inputs={"samples": [a_samples[f] for f in indices], "topology": topo, "reference": stable[indices[0]]},
                          params=AlbedoParams()))
     albedos: list[Out] = [Out(first.id)]
     rounds_raw: list[dict[int, Out]] = [solve("0/", albedos[0])]
     for r in range(1, ctx.seq.spec.light.refine + 1):
         shading = [Out(rounds_raw[-1][f].node, "shading") for f in indices]
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
-                              inputs={"samples": [samples[f] for f in indices], "shading": shading, "previous": albedos[-1],
-                                      "initial": albedos[0], "topology": topo, "reference": bodies[indices[0]]},
+                              inputs={"samples": [a_samples[f] for f in indices], "shading": shading, "previous": albedos[-1],
+                                      "initial": albedos[0], "topology": topo, "reference": stable[indices[0]]},
                               params=RefineParams()))
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
@@ -93,7 +103,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     # the round whose lights fit best; lights solved with it again are the cached ones of that round
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(indices))))
-    raw = solve("", Out(albedo.id))
+    raw = solve("", Out(albedo.id), final=True)
     fps = float(ing.get("fps") or 25.0)
     reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]
     lights: dict[int, Out] = {}
