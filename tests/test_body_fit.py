@@ -701,6 +701,11 @@ def test_edit_pose_cli_writes_and_merges_keyframes(tmp_path, monkeypatch):
     e = load_yaml(tmp_path / "sequences" / "b.edits.yaml", Edits)
     assert [k.frame for k in e.pose_keyframes] == [0, 3] and e.pose_keyframes[0].preset == "mountain"
     assert e.pose_keyframes[1].joints == {"head": (0.1, 0.0, 0.0), "neck01": (0.0, 0.0, 0.2)}
+    assert not e.pose_keyframes[1].carry  # a local correction unless asked
+    for flag, want in (("--carry", True), (None, True), ("--local", False)):  # kept until changed
+        res = cli.invoke(app, ["edit", "pose", "b", "--frame", "3", *([flag] if flag else []), "--joint", "head", "--rot", "0.1,0,0"])
+        assert res.exit_code == 0, res.output
+        assert load_yaml(tmp_path / "sequences" / "b.edits.yaml", Edits).pose_keyframes[1].carry is want
     before = (tmp_path / "sequences" / "b.edits.yaml").read_text()
     for args, msg in ((["--joint", "elbow", "--rot", "0,0,0"], "unknown joint 'elbow'"),
                       (["--joint", "lowerleg01.L", "--rot", "-2,0,0"], "outside its limits"),
