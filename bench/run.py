@@ -667,7 +667,7 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
     yoga, and augment.thesis_speedup against the thesis' 1380 min); then one per-joint pose
     edit on the middle frame and `augment` again: augment.edit_node_frac (nodes recomputed /
     nodes of the full run) and augment.edit_time_frac (its wall time / the full run's), also
-    as augment.<name>_edit_*."""
+    as augment.<name>_edit_*, and augment.<name>_edit_nodes.<stage>, what it recomputed per stage."""
     from flows.pipeline import augment
 
     seq, key = bench_sequence(name)
@@ -689,9 +689,12 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
         edited = pose_edit(seq, ctx, frames[len(frames) // 2])
         t0 = time.perf_counter()
         with Runner(store, scheduler="processes", workers=workers) as r:
-            _, again = augment(edited, store, r, out_dir=Path(tmp) / "out")
+            ctx2, again = augment(edited, store, r, out_dir=Path(tmp) / "out")
         out[f"augment.{key}_edit_node_frac"] = round(again["computed"] / summary["nodes"], 4)
         out[f"augment.{key}_edit_time_frac"] = round((time.perf_counter() - t0) / total, 4)
+        for nid in ctx2.result.ran:  # what the edit recomputed, per stage
+            k = f"augment.{key}_edit_nodes.{ctx2.graph.nodes[nid].stage}"
+            out[k] = out.get(k, 0) + 1
         if name == "yoga":
             out["augment.edit_node_frac"] = out["augment.yoga_edit_node_frac"]
             out["augment.edit_time_frac"] = out["augment.yoga_edit_time_frac"]
