@@ -1,6 +1,7 @@
-"""Lighting stage: per-frame colour samples of the posed body -> one albedo node -> per-frame
-lights -> temporally smoothed lights (a chain of cheap nodes: a frame whose window has no
-valid samples takes the previous frame's lights) -> re-rendered check frames."""
+"""Lighting stage: per-frame colour samples of the posed body -> one albedo node (on the
+automatic track's bodies where a per-joint pose keyframe refits some) -> per-frame lights ->
+temporally smoothed lights (a chain of cheap nodes: a frame whose window has no valid samples
+takes the previous frame's lights) -> re-rendered check frames."""
 
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     geo = geometry(ctx, which)
     if isinstance(geo, str):
         return geo
-    bodies, topo, stable = geo
+    bodies, topo, unsteered = geo
     ing = ctx.outputs["ingest"]
     masks: dict[int, Out] = ctx.outputs["segment"]["masks"]
     indices = [f for f in ing["indices"] if f in bodies and f in masks]
@@ -62,8 +63,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     a_samples: dict[int, Out] = {}
     a_systems: dict[int, Out] = {}
     for f in indices:
-        for name, body, smp, sys_ in (("", bodies[f], samples, systems), ("unsteered/", stable[f], a_samples, a_systems)):
-            if name and stable[f] == bodies[f]:
+        for name, body, smp, sys_ in (("", bodies[f], samples, systems), ("unsteered/", unsteered[f], a_samples, a_systems)):
+            if name and unsteered[f] == bodies[f]:
                 a_samples[f], a_systems[f] = samples[f], systems[f]
                 continue
             n = ctx.add(Node(f"light/{tag}samples/{name}{f:06d}", sample_colors, STAGE,
@@ -77,7 +78,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
 
     def solve(tag_r: str, albedo: Out, final: bool = False) -> dict[int, Out]:
         raw: dict[int, Out] = {}
-        smp, sys_, geo_ = (samples, systems, bodies) if final else (a_samples, a_systems, stable)
+        smp, sys_, geo_ = (samples, systems, bodies) if final else (a_samples, a_systems, unsteered)
         for f in indices:
             n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
                              inputs={"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo},
@@ -87,7 +88,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
 
     # round 0: the thesis' statistical albedo; then rounds of alternating least squares
     first = ctx.add(Node(f"light/{tag}albedo/0", estimate_albedo, STAGE,
-                         inputs={"samples": [a_samples[f] for f in indices], "topology": topo, "reference": stable[indices[0]]},
+                         inputs={"samples": [a_samples[f] for f in indices], "topology": topo, "reference": unsteered[indices[0]]},
                          params=AlbedoParams()))
     albedos: list[Out] = [Out(first.id)]
     rounds_raw: list[dict[int, Out]] = [solve("0/", albedos[0])]
@@ -95,7 +96,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         shading = [Out(rounds_raw[-1][f].node, "shading") for f in indices]
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
                               inputs={"samples": [a_samples[f] for f in indices], "shading": shading, "previous": albedos[-1],
-                                      "initial": albedos[0], "topology": topo, "reference": stable[indices[0]]},
+                                      "initial": albedos[0], "topology": topo, "reference": unsteered[indices[0]]},
                               params=RefineParams()))
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
