@@ -13,8 +13,9 @@ user made at the key frame (key minus the track's fit there): fully at the key f
 they are pinned, and linearly less over `span` frames on either side, so that a moving joint
 keeps its motion. The frames further away keep the track's fits, so the edit recomputes only
 what those frames feed. On yoga (a 0.1 rad forearm correction at frame 149, 13 frames either
-side) the refits kept every other joint within 0.07 rad of the track and the root within
-13 mm, the silhouette IoU as good or better, at 0.9 s per 1080p frame. A keyframe with `carry` also
+side) the refits kept every other joint within 0.06 rad of the track (0.105 on the last
+frame) and the root within 9 mm, the silhouette IoU as good or better, at 0.9 s per 1080p
+frame. A keyframe with `carry` also
 restarts the tracking from its corrected pose (flows/stages/body.py), for a failure the
 tracker would otherwise keep.
 """
