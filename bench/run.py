@@ -662,9 +662,12 @@ def pose_edit(seq, ctx, frame: int, joint: str = "lowerarm01.L", delta: float = 
 
 
 def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str, float]:
-    """The whole pipeline on `name` from an empty store on `workers` local workers (worker
-    start-up included, as a user sees it): augment.<name>_total_s (augment.yoga_total_s for
-    yoga, and augment.thesis_speedup against the thesis' 1380 min); then one per-joint pose
+    """The whole pipeline on `name` on `workers` local workers (worker start-up included, as a
+    user sees it). A synthetic sequence's source video is rendered first, into an empty store
+    (augment.<name>_source_s: the stand-in for a camera, not processing); then the processing
+    of that video, every stage: augment.<name>_total_s (augment.yoga_total_s for yoga, and
+    augment.thesis_speedup against the thesis' 1380 min of processing), and
+    augment.<name>_from_empty_s, the two together; then one per-joint pose
     edit on the middle frame and `augment` again: augment.edit_node_frac (nodes recomputed /
     nodes of the full run) and augment.edit_time_frac (its wall time / the full run's), also
     as augment.<name>_edit_*, and augment.<name>_edit_nodes.<stage>, what it recomputed per stage."""
@@ -675,11 +678,19 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
         store.check_writable()
+        source = 0.0
+        if seq.spec.source.kind == "synthetic":
+            t0 = time.perf_counter()
+            with Runner(store, scheduler="processes", workers=workers) as r:
+                augment(seq, store, r, out_dir=None, stage="synth")
+            source = time.perf_counter() - t0
+            out[f"augment.{key}_source_s"] = round(source, 1)
         t0 = time.perf_counter()
         with Runner(store, scheduler="processes", workers=workers) as r:
             ctx, summary = augment(seq, store, r, out_dir=Path(tmp) / "out")
         total = time.perf_counter() - t0
         out[f"augment.{key}_total_s"] = round(total, 1)
+        out[f"augment.{key}_from_empty_s"] = round(source + total, 1)
         out[f"augment.{key}_nodes"] = summary["nodes"]
         out[f"augment.{key}_computed"] = summary["computed"]
         if name == "yoga":
@@ -698,7 +709,7 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
         if name == "yoga":
             out["augment.edit_node_frac"] = out["augment.yoga_edit_node_frac"]
             out["augment.edit_time_frac"] = out["augment.yoga_edit_time_frac"]
-        print(f"  {name}: {total:.0f} s for {summary['nodes']} nodes; a pose edit recomputes {again['computed']} nodes "
+        print(f"  {name}: source {source:.0f} s, processing {total:.0f} s for {summary['nodes']} nodes; a pose edit recomputes {again['computed']} nodes "
               f"({out[f'augment.{key}_edit_node_frac']:.1%}) in {out[f'augment.{key}_edit_time_frac']:.1%} of the time", flush=True)
     return out
 

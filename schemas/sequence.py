@@ -145,6 +145,9 @@ class LightSpec(_Model):
     refine: int = Field(default=8, ge=0, le=32, description=(
         "rounds of alternating least squares after the thesis' statistical albedo: the albedo that best explains "
         "every frame's samples under the lights just recovered, then the lights again (0: the thesis' single pass)"))
+    refine_frames: int = Field(default=60, ge=0, description=(
+        "frames the refinement rounds solve lights on and refit the albedo from, evenly spread over the sequence "
+        "(0: every frame); the statistical albedo and the final lights use every frame"))
 
 
 class SequenceSpec(_Model):

@@ -459,6 +459,18 @@ def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_on
     # the final lights change unless the refined run had kept round 0's anyway (which round fits
     # best depends on the numerics of the machine's scipy)
     assert any(n.startswith("light/lights/") for n in ran) == (m["albedo_round"] != 0), (m["albedo_round"], sorted(ran))
+    # refinement rounds on a spread of the frames (the first and the last of the four); the
+    # statistical albedo, the samples and the final lights still cover every frame
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", refine=2, refine_frames=2)}))
+    with Runner(st, scheduler="sync") as r:
+        ctx3, _ = augment(seq, st, r, out_dir=None)
+    frames = ctx3.outputs["light"]["frames"]
+    for k in range(3):
+        solved = sorted(int(n.rsplit("/", 1)[1]) for n in ctx3.graph.nodes if n.startswith(f"light/raw/{k}/"))
+        assert solved == [frames[0], frames[-1]], (k, solved)
+    assert sorted(int(n.rsplit("/", 1)[1]) for n in ctx3.graph.nodes if n.startswith("light/raw/") and n.count("/") == 2) == frames
+    assert not any("/samples/" in n or n.endswith("albedo/0") for n in ctx3.result.ran)
+    assert all(ctx3.result.digests[ctx3.outputs["light"]["lights"][f].node] for f in frames)
 
 
 def test_the_round_whose_lights_fit_best_is_kept(scene, samples):

@@ -76,10 +76,16 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                              params=LightParams(frame=f, floor=floor), frame=f))
             sys_[f] = Out(n.id)
 
+    from tasks.ingest.contact import sample_frames
+
+    spec = ctx.seq.spec.light
+    # the refinement rounds' frames: a spread of the sequence (the albedo is one for all frames)
+    rounds_at = sample_frames(indices, spec.refine_frames) if spec.refine_frames else list(indices)
+
     def solve(tag_r: str, albedo: Out, final: bool = False) -> dict[int, Out]:
         raw: dict[int, Out] = {}
         smp, sys_, geo_ = (samples, systems, bodies) if final else (a_samples, a_systems, unsteered)
-        for f in indices:
+        for f in indices if final else rounds_at:
             n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
                              inputs={"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo},
                              params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
@@ -92,18 +98,18 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          params=AlbedoParams()))
     albedos: list[Out] = [Out(first.id)]
     rounds_raw: list[dict[int, Out]] = [solve("0/", albedos[0])]
-    for r in range(1, ctx.seq.spec.light.refine + 1):
-        shading = [Out(rounds_raw[-1][f].node, "shading") for f in indices]
+    for r in range(1, spec.refine + 1):
+        shading = [Out(rounds_raw[-1][f].node, "shading") for f in rounds_at]
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
-                              inputs={"samples": [a_samples[f] for f in indices], "shading": shading, "previous": albedos[-1],
+                              inputs={"samples": [a_samples[f] for f in rounds_at], "shading": shading, "previous": albedos[-1],
                                       "initial": albedos[0], "topology": topo, "reference": unsteered[indices[0]]},
                               params=RefineParams()))
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
-    fitted = [raw[f] for raw in rounds_raw for f in indices]
+    fitted = [raw[f] for raw in rounds_raw for f in rounds_at]
     # the round whose lights fit best; lights solved with it again are the cached ones of that round
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
-                          params=ChooseParams(frames=len(indices))))
+                          params=ChooseParams(frames=len(rounds_at))))
     raw = solve("", Out(albedo.id), final=True)
     fps = float(ing.get("fps") or 25.0)
     reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]
@@ -115,8 +121,6 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          inputs={"window": window, **({"previous": prev} if prev is not None else {})},
                          params=SmoothParams(frame=f, fps=fps), frame=f))
         lights[f] = prev = Out(n.id)
-    from tasks.ingest.contact import sample_frames
-
     shown = sample_frames(indices)
     relit: dict[int, Out] = {}
     for f in shown:
@@ -126,7 +130,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
     return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos,
-            "rounds_raw": rounds_raw, "systems": systems, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
+            "rounds_raw": rounds_raw, "rounds_at": rounds_at, "systems": systems, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
 
 
 def build(ctx: Context) -> bool:
@@ -223,9 +227,13 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     lights = {f: ctx.read(o["lights"][f], Lights) for f in frames}
     raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
-    # a frame's work: its samples, its light system and its light solve in every round (the final solve is a cached one)
-    per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames]), ctx.wall_s([o["systems"][f] for f in frames])]
-                       + [ctx.wall_s([r[f] for f in frames]) for r in o["rounds_raw"]], axis=0)
+    # a frame's work: its samples, its light system, its final light solve (a cached one where a round solved
+    # the frame), and its share of the rounds' solves
+    rounds_at = set(o["rounds_at"])
+    final = [0.0 if f in rounds_at else w for f, w in zip(frames, ctx.wall_s([o["raw"][f] for f in frames]))]
+    shared = sum(sum(ctx.wall_s(list(r.values()))) for r in o["rounds_raw"]) / max(1, len(frames))
+    per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames]), ctx.wall_s([o["systems"][f] for f in frames]), final],
+                       axis=0) + shared
     chosen = ctx.result.digests[o["albedo"].node]["out"]
     out: dict[str, float] = {
         "frames": len(frames),

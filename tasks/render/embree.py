@@ -128,7 +128,12 @@ class RenderResult:
 
 
 def _threads() -> int:
-    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    """Ray-casting threads: the process's share of the machine, at most 4. A local worker's
+    share is its OMP_NUM_THREADS (the runner sets it to cores / workers), so workers casting
+    rays side by side do not oversubscribe the cores; elsewhere, the cores it may run on."""
+    share = os.environ.get("OMP_NUM_THREADS", "")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(4, int(share) if share.isdigit() else cores))
 
 
 class Scene:
