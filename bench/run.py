@@ -512,11 +512,12 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     one thread), on yoga frames rendered at 1080p from the true body, per frame:
     light.sample_s (colour sampling), light.system_s (the candidates' light transport, once),
     light.solve_s (one light solve: NNLS and the shading), and light.frame_s = sampling +
-    system + one solve per albedo round (the thesis' round and LightSpec().refine rounds of
-    least squares). Per sequence: light.albedo_s, the clustering of a `sequence_frames`-frame
+    system + the final solve + the frame's share of the albedo rounds' solves (the thesis'
+    round and LightSpec().refine rounds of least squares, each on LightSpec().refine_frames
+    frames of the sequence). Per sequence: light.albedo_s, the clustering of a `sequence_frames`-frame
     sequence's samples (the rendered frames' samples repeated, each copy with its own sensor
     noise: the real count and spread of samples), and light.refine_s, one least-squares
-    albedo round over them."""
+    albedo round over the refine_frames of them a round uses."""
     import os
 
     from schemas.sequence import LightSpec
@@ -559,18 +560,20 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
             shading[f] = solve_frame_lights(system, samples[f], albedo, surf, topo, p)[1]
             t_solve.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        refine_albedo(many, [shading[picked[k % len(picked)]] for k in range(sequence_frames)], albedo, albedo, topo,
+        spread = min(sequence_frames, LightSpec().refine_frames or sequence_frames)  # the rounds' frames
+        refine_albedo(many[:spread], [shading[picked[k % len(picked)]] for k in range(spread)], albedo, albedo, topo,
                       shots[picked[0]][1], RefineParams())
         out["light.refine_s"] = round(time.perf_counter() - t0, 3)
     finally:
         os.sched_setaffinity(0, affinity)
     rounds = 1 + LightSpec().refine
+    share = min(sequence_frames, LightSpec().refine_frames or sequence_frames) / sequence_frames  # of the frames a round solves
     out["light.sample_s"] = round(float(np.mean(t_sample)), 3)
     out["light.system_s"] = round(float(np.mean(t_system)), 3)
     out["light.solve_s"] = round(float(np.mean(t_solve)), 3)
-    out["light.frame_s"] = round(out["light.sample_s"] + out["light.system_s"] + rounds * out["light.solve_s"], 3)
+    out["light.frame_s"] = round(out["light.sample_s"] + out["light.system_s"] + (1 + rounds * share) * out["light.solve_s"], 3)
     out["light.samples_per_frame"] = int(np.mean([s.valid.sum() for s in samples.values()]))
-    print(f"  light: sampling {out['light.sample_s']} s + system {out['light.system_s']} s + {rounds} x solve "
+    print(f"  light: sampling {out['light.sample_s']} s + system {out['light.system_s']} s + {1 + rounds * share:.2f} x solve "
           f"{out['light.solve_s']} s = {out['light.frame_s']} s per 1080p frame; albedo of {sequence_frames} frames "
           f"{out['light.albedo_s']} s, a least-squares round {out['light.refine_s']} s", flush=True)
     return out

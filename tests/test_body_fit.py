@@ -120,6 +120,16 @@ def test_rasteriser_fills_the_pixels_whose_centres_the_triangles_cover():
         ref = reference(cull)
         assert ref.sum() > 200 and (got != ref).sum() <= 2  # float32 corners: a centre on an edge may go either way
     assert np.array_equal(rasterise(uv, faces, w, h), Rasteriser(faces, w, h, len(uv))(uv))
+    # fill after fill into the same buffers: each the fresh image, its box cv2's bounding rect
+    import cv2
+
+    r = Rasteriser(faces, w, h, len(uv))
+    for k in range(4):
+        moved = uv * (0.4 + 0.3 * k) + 9 * k - 15
+        img = r(moved)
+        assert np.array_equal(img, rasterise(moved, faces, w, h)) and r.box == cv2.boundingRect(img), k
+    r(np.full_like(uv, -100.0))  # everything off the image
+    assert r.box == (0, 0, 0, 0) and not r.image.any()
     bad = uv.copy()
     bad[0] = (np.nan, np.inf)
     assert Rasteriser(faces, w, h, len(uv))(bad).shape == (h, w)

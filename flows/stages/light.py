@@ -1,5 +1,6 @@
 """Lighting stage: per-frame colour samples of the posed body -> one albedo node (on the
-automatic track's bodies where a per-joint pose keyframe refits some) -> per-frame lights ->
+automatic track's bodies where a per-joint pose keyframe refits some), refined in rounds of
+light solves on `light.refine_frames` frames spread over the sequence -> per-frame lights ->
 temporally smoothed lights (a chain of cheap nodes: a frame whose window has no valid samples
 takes the previous frame's lights) -> re-rendered check frames."""
 

@@ -253,7 +253,8 @@ class Target:
         if ext is None:
             raise InputError(f"frame {frame}: the actor's mask is empty; a body cannot be fitted to it")
         self.extent = ext
-        self.box = np.asarray(cv2.boundingRect(self.mask), np.float64)  # x, y, w, h
+        self.rect = tuple(int(v) for v in cv2.boundingRect(self.mask))  # x, y, w, h
+        self.box = np.asarray(self.rect, np.float64)
         self._raster: Rasteriser | None = None
         self._raster_faces: np.ndarray | None = None
         self.keypoints: KeypointTerms | None = None
@@ -275,6 +276,16 @@ class Target:
             self._raster_faces = faces
         uv, _ = self.view.project(points)
         return r(uv)
+
+    def last_mismatch(self) -> tuple[int, tuple[int, int, int, int]]:
+        """(E_s, bounding box (x, y, w, h)) of the silhouette the last `silhouette` call filled:
+        the pixels where it and the mask differ, counted in the window of their two boxes
+        (outside it both are empty)."""
+        r = self._raster
+        if r is None:
+            raise InputError("Target.last_mismatch: no silhouette has been filled yet")
+        rows, cols = r.roi(self.rect)
+        return mismatch(r.image[rows, cols], self.mask[rows, cols]), r.box
 
 
 _ARMS = tuple((INDEX[f"upperarm01.{s}"], INDEX[f"lowerarm01.{s}"], INDEX[f"wrist.{s}"]) for s in "LR")
@@ -393,6 +404,7 @@ class PoseEnergy:
         self.feet = (poser.proxy_part == _FEET[0], poser.proxy_part == _FEET[1])
         self.anchors: FootAnchors | None = None
         self.evals = 0
+        self._memo: dict[bytes, float] = {}  # E at the parameters seen (the optimisers revisit their best points)
         self.lo = JOINT_LIMITS[:, :, 0].astype(np.float64)
         self.hi = JOINT_LIMITS[:, :, 1].astype(np.float64)
         w = np.ones(space.size)
@@ -405,6 +417,7 @@ class PoseEnergy:
         proxy = self.poser.pose(fit.root_translation.astype(np.float64), fit.rotvecs.astype(np.float64)).proxy
         height, centre = foot_state(proxy - [0, 0, proxy[:, 2].min()], self.feet)
         self.anchors = FootAnchors(standing=height < self.p.contact_m, centre=centre)
+        self._memo.clear()
         return self.anchors
 
     def pose(self, x: np.ndarray):
@@ -427,7 +440,8 @@ class PoseEnergy:
         self.evals += 1
         x, t, r, posed = self.pose(x)
         sil = self.target.silhouette(posed.proxy, self.rig.proxy_faces)
-        e_s = float(mismatch(sil, self.target.mask))
+        e_s, (sx, sy, sw, sh) = self.target.last_mismatch()
+        e_s = float(e_s)
         e_t = 0.0
         if self.x_ref is not None and self.p.beta > 0:
             e_t = float(np.sum(np.expm1(self.p.delta * np.abs(x - self.x_ref) * self.t_weight)))
@@ -448,13 +462,16 @@ class PoseEnergy:
             height, centre = foot_state(posed.proxy, self.feet)
             e += self.p.contact_weight * contact_slide(height, centre, self.anchors, self.p.contact_m, self.p.contact_cap)
         if self.p.extent_weight > 0:
-            x0, y0, w, h = cv2.boundingRect(sil)
             bx, by, bw, bh = self.target.box
-            e += self.p.extent_weight * (abs(x0 - bx) + abs(y0 - by) + abs(x0 + w - bx - bw) + abs(y0 + h - by - bh))
+            e += self.p.extent_weight * (abs(sx - bx) + abs(sy - by) + abs(sx + sw - bx - bw) + abs(sy + sh - by - bh))
         return e, e_s, e_t, e_i, sil
 
     def __call__(self, x: np.ndarray) -> float:
-        return self.terms(x)[0]
+        key = np.asarray(x, np.float64).tobytes()
+        e = self._memo.get(key)
+        if e is None:
+            e = self._memo[key] = self.terms(x)[0]
+        return e
 
 
 def _nelder_mead(fun, x0: np.ndarray, steps: np.ndarray, maxfev: int, maxiter: int | None = None) -> np.ndarray:

@@ -278,6 +278,8 @@ class Poser:
         self.cap_radius = rig.cap_radius.astype(np.float64)
         # a vertex farther than this from a capsule's midpoint cannot be inside it
         self.cap_reach = np.linalg.norm(self.c1 - self.c0, axis=1) / 2 + self.cap_radius
+        # P x C: the reach where a vertex may penetrate the capsule, -1 (never) where it may not
+        self._reach_or_never = np.where(self.cap_mask, self.cap_reach[None], -1.0)
 
     def pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> Posed:
         GR, Gt = joint_transforms(self.heads, root_translation, rotvecs)
@@ -300,7 +302,7 @@ class Poser:
 
         out = np.zeros(len(posed.proxy))
         mid = (posed.cap_p0 + posed.cap_p1) / 2
-        vi, ci = np.nonzero((cdist(posed.proxy, mid) < self.cap_reach[None]) & self.cap_mask)
+        vi, ci = np.nonzero(cdist(posed.proxy, mid) < self._reach_or_never)
         if not len(vi):
             return out
         a, b = posed.cap_p0[ci], posed.cap_p1[ci]

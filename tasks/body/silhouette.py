@@ -56,7 +56,7 @@ def _kernel():
 
         @wp.kernel
         def fill(uv: wp.array(dtype=wp.vec2), faces: wp.array(dtype=wp.int32, ndim=2), cull: int,
-                 img: wp.array(dtype=wp.uint8, ndim=2)):
+                 img: wp.array(dtype=wp.uint8, ndim=2), box: wp.array(dtype=wp.int32)):
             k = wp.tid()
             a = uv[faces[k, 0]]
             b = uv[faces[k, 1]]
@@ -76,6 +76,11 @@ def _kernel():
                 span = widen(c, a, py, span)
                 x0 = wp.max(int(wp.ceil(span[0] - 0.5)), 0)
                 x1 = wp.min(int(wp.floor(span[1] - 0.5)), w - 1)
+                if x0 <= x1:  # the filled pixels' bounding box: x min, y min, x max, y max
+                    wp.atomic_min(box, 0, x0)
+                    wp.atomic_min(box, 1, y)
+                    wp.atomic_max(box, 2, x1)
+                    wp.atomic_max(box, 3, y)
                 for x in range(x0, x1 + 1):
                     img[y, x] = wp.uint8(1)
 
@@ -88,7 +93,9 @@ class Rasteriser:
     (height, width) uint8 {0, 1} image, again and again: the buffers stay allocated, so one
     fill of ~1,200 triangles at 960x540 costs about a millisecond. With `cull`, only the
     triangles whose image-space corners turn clockwise on screen (positive area with y down:
-    the side a closed surface shows the camera, in the rig's winding) are filled."""
+    the side a closed surface shows the camera, in the rig's winding) are filled. `box` is the
+    filled pixels' bounding box (x, y, w, h), as cv2.boundingRect gives it; only that box is
+    cleared before the next fill, and the launch is recorded once and replayed."""
 
     def __init__(self, faces: np.ndarray, width: int, height: int, points: int, cull: bool = False) -> None:
         import warp as wp
@@ -103,23 +110,42 @@ class Rasteriser:
         self.image = np.zeros((self.height, self.width), np.uint8)
         self._uv = np.zeros((self.points, 2), np.float32)
         self._faces = f
+        self._box = np.zeros(4, np.int32)
         self._w = (wp.array(self._uv, dtype=wp.vec2, device="cpu", copy=False),
                    wp.array(self._faces, dtype=wp.int32, device="cpu", copy=False),
-                   wp.array(self.image, dtype=wp.uint8, device="cpu", copy=False))
+                   wp.array(self.image, dtype=wp.uint8, device="cpu", copy=False),
+                   wp.array(self._box, dtype=wp.int32, device="cpu", copy=False))
+        self._cmd = (wp.launch(_kernel(), dim=len(f), inputs=[self._w[0], self._w[1], int(self.cull), self._w[2], self._w[3]],
+                               device="cpu", record_cmd=True) if len(f) else None)
+        self.box = (0, 0, 0, 0)
+
+    def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
+        """(rows, columns): the smallest window holding the last fill's box and `other` (x, y,
+        w, h), outside which both are empty."""
+        boxes = [b for b in (self.box, other) if b[2] > 0 and b[3] > 0]
+        if not boxes:
+            return slice(0, 0), slice(0, 0)
+        x0 = min(b[0] for b in boxes)
+        y0 = min(b[1] for b in boxes)
+        x1 = max(b[0] + b[2] for b in boxes)
+        y1 = max(b[1] + b[3] for b in boxes)
+        return slice(y0, y1), slice(x0, x1)
 
     def __call__(self, uv: np.ndarray) -> np.ndarray:
         """The filled image for pixel positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5,
         0.5)); the returned array is this rasteriser's buffer, overwritten by the next call."""
-        import warp as wp
-
         u = np.asarray(uv)
         if u.shape != (self.points, 2):
             raise InputError(f"rasterise: expected ({self.points}, 2) pixel positions, got {u.shape}")
         # far-off or non-finite points (behind the camera) clamped a few images away: the spans stay short
         np.clip(np.nan_to_num(u, nan=-1e6, posinf=1e6, neginf=-1e6), -4.0 * self.width, 5.0 * self.width, out=self._uv)
-        self.image.fill(0)
-        if len(self._faces):
-            wp.launch(_kernel(), dim=len(self._faces), inputs=[self._w[0], self._w[1], int(self.cull), self._w[2]], device="cpu")
+        x, y, w, h = self.box
+        self.image[y:y + h, x:x + w] = 0  # everything else is still clear
+        self._box[:] = (self.width, self.height, -1, -1)
+        if self._cmd is not None:
+            self._cmd.launch()
+        x0, y0, x1, y1 = (int(v) for v in self._box)
+        self.box = (x0, y0, x1 - x0 + 1, y1 - y0 + 1) if x1 >= x0 else (0, 0, 0, 0)
         return self.image
 
 
