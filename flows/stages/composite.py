@@ -76,6 +76,14 @@ def build(ctx: Context) -> bool:
     bmask = body_masks(ctx, cl)
     camera = ing["camera"]
     user = tuple(sorted(e.frame for e in ctx.seq.edits.fit_keyframes))
+    # flow between consecutive frames (before the keyframes: the flow does not need them, so it
+    # runs beside the body's pose chain while the keyframes wait for it)
+    flows: dict[int, Out] = {}
+    for prev, f in zip(frames[:-1], frames[1:]):
+        n = ctx.add(Node(f"{STAGE}/flow/{f:06d}", pair_flow, STAGE,
+                         inputs={"before": ing["frames"][prev], "after": ing["frames"][f], "mask_before": masks[prev], "mask_after": masks[f]},
+                         params=FlowParams(frame=f, previous=prev), frame=f))
+        flows[f] = Out(n.id)
     scores = []
     if not user:
         for f in frames:
@@ -88,13 +96,6 @@ def build(ctx: Context) -> bool:
     if choice is None:  # plan mode: the keyframes are not known yet
         return False
     keys = list(choice.frames)
-    # flow between consecutive frames
-    flows: dict[int, Out] = {}
-    for prev, f in zip(frames[:-1], frames[1:]):
-        n = ctx.add(Node(f"{STAGE}/flow/{f:06d}", pair_flow, STAGE,
-                         inputs={"before": ing["frames"][prev], "after": ing["frames"][f], "mask_before": masks[prev], "mask_after": masks[f]},
-                         params=FlowParams(frame=f, previous=prev), frame=f))
-        flows[f] = Out(n.id)
     # tracks: seeded at each keyframe, forward to the next keyframe and backward to the previous
     pos = {f: i for i, f in enumerate(frames)}
     fw: dict[int, Out] = {}
