@@ -305,14 +305,18 @@ _CHEST_CHAIN = _chain(_CHEST)
 
 
 def reach_excess(heads: np.ndarray, root_translation: np.ndarray, rotvecs: np.ndarray, joints: np.ndarray,
-                 behind: float) -> float:
+                 behind: float, rot: np.ndarray | None = None) -> float:
     """E_reach before its weight: over both arms' elbow and wrist, how far the direction from
     the shoulder points behind the chest's frontal plane beyond `behind` (sines, summed).
     heads (J, 3) rest joint heads [m]; root_translation (3,) [m]; rotvecs (J, 3) [rad]; joints
-    (J, 3) the posed joint positions [m]."""
-    rot = np.eye(3)
-    for m in Rotation.from_rotvec(np.asarray(rotvecs, np.float64)[list(_CHEST_CHAIN)]).as_matrix():
-        rot = rot @ m  # the chest's world rotation: its chain's local rotations, root first
+    (J, 3) the posed joint positions [m]; rot (J, 3, 3), the joints' world rotations where
+    already known (`Posed.rot`), else composed here from rotvecs."""
+    if rot is not None:
+        rot = rot[_CHEST]
+    else:
+        rot = np.eye(3)
+        for m in Rotation.from_rotvec(np.asarray(rotvecs, np.float64)[list(_CHEST_CHAIN)]).as_matrix():
+            rot = rot @ m  # the chest's world rotation: its chain's local rotations, root first
     back = rot[:, 1]  # the chest's rest +Y (the body's back) in the world
     total = 0.0
     for shoulder, *ends in _ARMS:
@@ -327,7 +331,7 @@ _FEET = (INDEX["foot.L"], INDEX["foot.R"])
 
 def foot_state(proxy: np.ndarray, feet: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Each foot's height and place: proxy (P, 3) posed proxy vertices [m]; feet, per foot
-    (left, right), the boolean mask (P,) of its proxy vertices. Returns height (2,) [m] of the
+    (left, right), the indices (or the boolean mask (P,)) of its proxy vertices. Returns height (2,) [m] of the
     foot's lowest vertex above the floor (z = 0) and centre (2, 2) [m], the centroid of its
     vertices in the floor plane - the point the synthetic routines keep still (tasks/synth/stance.py)."""
     height = np.array([proxy[m, 2].min() for m in feet])
@@ -401,7 +405,7 @@ class PoseEnergy:
         self.rig, self.poser, self.space, self.target, self.p = rig, poser, space, target, params
         self.x_ref = x_ref
         self.fixed = fixed or {}
-        self.feet = (poser.proxy_part == _FEET[0], poser.proxy_part == _FEET[1])
+        self.feet = (np.flatnonzero(poser.proxy_part == _FEET[0]), np.flatnonzero(poser.proxy_part == _FEET[1]))
         self.anchors: FootAnchors | None = None
         self.evals = 0
         self._memo: dict[bytes, float] = {}  # E at the parameters seen (the optimisers revisit their best points)
@@ -431,7 +435,7 @@ class PoseEnergy:
         if self.space.floor:
             lift = -posed.proxy[:, 2].min()
             posed = type(posed)(joints=posed.joints + [0, 0, lift], proxy=posed.proxy + [0, 0, lift],
-                                cap_p0=posed.cap_p0 + [0, 0, lift], cap_p1=posed.cap_p1 + [0, 0, lift])
+                                cap_p0=posed.cap_p0 + [0, 0, lift], cap_p1=posed.cap_p1 + [0, 0, lift], rot=posed.rot)
             t = t + [0, 0, lift]
         return x, t, r, posed
 
@@ -449,7 +453,7 @@ class PoseEnergy:
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
         if self.p.reach_weight > 0:
-            e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind)
+            e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind, posed.rot)
         kt = self.target.keypoints
         if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0):
             uv, z = self.target.view.project(posed.joints)

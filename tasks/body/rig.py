@@ -233,16 +233,19 @@ def joint_transforms(heads: np.ndarray, root_translation: np.ndarray, rotvecs: n
         raise InputError(f"rotvecs must have shape ({J}, 3), got {r.shape}")
     local = Rotation.from_rotvec(r).as_matrix()
     h = np.asarray(heads, np.float64)
-    off = h - np.einsum("jab,jb->ja", local, h)  # each joint's rotation about its own head
-    GR = np.empty((J, 3, 3))
-    Gt = np.empty((J, 3))
+    # homogeneous 4x4 motions, each joint rotating about its own head: one product per depth
+    # of the tree (the same sums, in the same order, as the rotation and translation apart)
+    L = np.zeros((J, 4, 4))
+    L[:, :3, :3] = local
+    L[:, :3, 3] = h - np.einsum("jab,jb->ja", local, h)
+    L[:, 3, 3] = 1.0
+    G = np.empty((J, 4, 4))
     root = _LEVELS[0]
-    GR[root] = local[root]
-    Gt[root] = np.asarray(root_translation, np.float64) + off[root]
+    G[root] = L[root]
+    G[root, :3, 3] += np.asarray(root_translation, np.float64)
     for js, ps in zip(_LEVELS[1:], _LEVEL_PARENTS[1:]):  # a whole depth of the tree at once
-        GR[js] = GR[ps] @ local[js]
-        Gt[js] = np.einsum("jab,jb->ja", GR[ps], off[js]) + Gt[ps]
-    return GR, Gt
+        G[js] = G[ps] @ L[js]
+    return np.ascontiguousarray(G[:, :3, :3]), np.ascontiguousarray(G[:, :3, 3])
 
 
 def skin(points: np.ndarray, weights: np.ndarray, GR: np.ndarray, Gt: np.ndarray) -> np.ndarray:
@@ -253,12 +256,14 @@ def skin(points: np.ndarray, weights: np.ndarray, GR: np.ndarray, Gt: np.ndarray
 
 @dataclass(frozen=True)
 class Posed:
-    """The rig in one pose: joints (J, 3), proxy vertices (P, 3), capsule ends (C, 3) x 2, [m]."""
+    """The rig in one pose: joints (J, 3), proxy vertices (P, 3), capsule ends (C, 3) x 2, [m];
+    rot (J, 3, 3), the joints' world rotations (None where not kept)."""
 
     joints: np.ndarray
     proxy: np.ndarray
     cap_p0: np.ndarray
     cap_p1: np.ndarray
+    rot: np.ndarray | None = None
 
 
 class Poser:
@@ -288,7 +293,7 @@ class Poser:
         cj = self.cap_joint
         p0 = np.einsum("cab,cb->ca", GR[cj], self.c0) + Gt[cj]
         p1 = np.einsum("cab,cb->ca", GR[cj], self.c1) + Gt[cj]
-        return Posed(joints=joints, proxy=proxy, cap_p0=p0, cap_p1=p1)
+        return Posed(joints=joints, proxy=proxy, cap_p0=p0, cap_p1=p1, rot=GR)
 
     def full(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> np.ndarray:
         """(V, 3) float32: every vertex of the body in this pose."""
@@ -302,7 +307,8 @@ class Poser:
 
         out = np.zeros(len(posed.proxy))
         mid = (posed.cap_p0 + posed.cap_p1) / 2
-        vi, ci = np.nonzero(cdist(posed.proxy, mid) < self._reach_or_never)
+        # flat indices: np.nonzero of the 2D mask costs ~30x more, and gives the same pairs in the same order
+        vi, ci = np.divmod(np.flatnonzero(cdist(posed.proxy, mid) < self._reach_or_never), len(mid))
         if not len(vi):
             return out
         a, b = posed.cap_p0[ci], posed.cap_p1[ci]
