@@ -827,3 +827,48 @@ def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body)
                        InitialPoseParams(frame=0, energy=EnergyParams(floor=False, fit_height=240), yaw_steps=4))
     assert fit.iou > 0.8
     assert abs(fit.root_translation[2] - 4.0) < 0.6
+
+
+def test_kernel_poser_matches_numpy(rig):
+    """The warp posing of the pose energy agrees with the numpy Poser: joints, proxy, capsule
+    ends and rotations to 1e-12 m, the penetration sum to 1e-12 m, the same silhouette pixels;
+    and the energy is the same whichever path poses (E_s, E_i, E)."""
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.kernels import KernelPoser
+    from tasks.body.rig import Poser
+    from tasks.body.silhouette import Rasteriser, fit_view
+    from tasks.body.space import make_space
+
+    cam = _camera()
+    view = fit_view(cam, 0, cam.height)
+    poser = Poser(rig)
+    ras = Rasteriser(rig.proxy_faces, view.width, view.height, len(poser.proxy_rest), cull=True)
+    kp = KernelPoser(poser, True, ras, view)
+    rng = np.random.default_rng(5)
+    pens = []
+    for _ in range(20):
+        t, r = rng.normal(0, 0.1, 3), rng.normal(0, 0.5, (J, 3))
+        ref = poser.pose(t, r)
+        lift = -ref.proxy[:, 2].min()
+        want = ras(view.project(ref.proxy + [0, 0, lift])[0]).copy()
+        assert abs(kp.pose(t, r) - lift) < 1e-12
+        assert np.abs(kp.proxy - (ref.proxy + [0, 0, lift])).max() < 1e-12
+        assert np.abs(kp.joints - (ref.joints + [0, 0, lift])).max() < 1e-12
+        assert np.abs(kp.cap_p0 - (ref.cap_p0 + [0, 0, lift])).max() < 1e-12
+        assert np.abs(kp.cap_p1 - (ref.cap_p1 + [0, 0, lift])).max() < 1e-12
+        assert np.abs(kp.rot - ref.rot).max() < 1e-12
+        assert np.array_equal(kp.fill(), want)
+        pens.append(kp.penetration())
+        assert abs(pens[-1] - poser.penetration(ref).sum()) < 1e-12
+    assert max(pens) > 0.01  # random poses put limbs through the body: the test exercises the capsules
+    # the energy: its kernels against the numpy posing
+    space = make_space(rig.heads, True)
+    x = space.from_pose(np.zeros(3), np.zeros((J, 3)))
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), np.zeros((J, 3)))
+    en = PoseEnergy(rig, poser, space, Target(mask, cam, 0, cam.height), EnergyParams(), x.copy())
+    for _ in range(5):
+        y = x + rng.normal(0, 0.2, len(x))
+        e, e_s, _, e_i, _ = en.terms(y)
+        _, _, _, posed = en.pose(y)
+        assert e_s == float((en.target.silhouette(posed.proxy, rig.proxy_faces) != en.target.mask).sum())
+        assert abs(e_i - poser.penetration(posed).sum()) < 1e-12

@@ -57,7 +57,8 @@ from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
 from tasks.body.keypoints import Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
-from tasks.body.rig import Poser, Rig, RigParams, build_rig, surface_normals
+from tasks.body.kernels import KernelPoser
+from tasks.body.rig import Posed, Poser, Rig, RigParams, build_rig, surface_normals
 from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
 from tasks.camera import Camera
@@ -267,13 +268,19 @@ class Target:
                                p.turn_min)
             self.keypoints = kt if kt.active else None
 
+    def rasteriser(self, faces: np.ndarray, points: int) -> Rasteriser:
+        """The rasteriser `silhouette` fills for a mesh of `points` points and `faces` (Q, 3),
+        made on first use (a new mesh replaces it)."""
+        r = self._raster
+        if r is None or self._raster_faces is not faces or r.points != points:
+            r = self._raster = Rasteriser(faces, self.view.width, self.view.height, points, cull=True)
+            self._raster_faces = faces
+        return r
+
     def silhouette(self, points: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """(h, w) uint8 {0, 1}: the silhouette of the closed mesh (points (P, 3), faces (Q, 3)),
         the union of its triangles facing the camera; the buffer is reused by the next call."""
-        r = self._raster
-        if r is None or self._raster_faces is not faces or r.points != len(points):
-            r = self._raster = Rasteriser(faces, self.view.width, self.view.height, len(points), cull=True)
-            self._raster_faces = faces
+        r = self.rasteriser(faces, len(points))
         uv, _ = self.view.project(points)
         return r(uv)
 
@@ -414,6 +421,8 @@ class PoseEnergy:
         w = np.ones(space.size)
         w[: space.n_trans] = params.trans_weight
         self.t_weight = w
+        # the posing, projection, fill and capsule test of `terms` in warp kernels
+        self.kernel = KernelPoser(poser, space.floor, target.rasteriser(rig.proxy_faces, len(poser.proxy_rest)), target.view)
 
     def anchor(self, fit: PoseFit) -> FootAnchors:
         """Anchor E_contact at the feet of `fit`, the previous frame's pose (stood on the floor
@@ -440,16 +449,27 @@ class PoseEnergy:
         return x, t, r, posed
 
     def terms(self, x: np.ndarray) -> tuple[float, float, float, float, np.ndarray]:
-        """(E, E_s, E_t, E_i, model silhouette) at parameters x."""
+        """(E, E_s, E_t, E_i, model silhouette) at parameters x; the silhouette is a buffer
+        the next call overwrites. Posed as `pose` does, in the kernels of tasks/body/kernels.py."""
         self.evals += 1
-        x, t, r, posed = self.pose(x)
-        sil = self.target.silhouette(posed.proxy, self.rig.proxy_faces)
+        x = np.asarray(x, np.float64)
+        if self.fixed:
+            x = x.copy()
+            for i, v in self.fixed.items():
+                x[i] = v
+        t, r = self.space.to_pose(x, 0.0)
+        k = self.kernel
+        lift = k.pose(t, r)
+        if self.space.floor:
+            t = t + [0, 0, lift]
+        posed = Posed(joints=k.joints, proxy=k.proxy, cap_p0=k.cap_p0, cap_p1=k.cap_p1, rot=k.rot)
+        sil = k.fill()
         e_s, (sx, sy, sw, sh) = self.target.last_mismatch()
         e_s = float(e_s)
         e_t = 0.0
         if self.x_ref is not None and self.p.beta > 0:
             e_t = float(np.sum(np.expm1(self.p.delta * np.abs(x - self.x_ref) * self.t_weight)))
-        e_i = float(self.poser.penetration(posed).sum()) if self.p.gamma > 0 else 0.0
+        e_i = k.penetration() if self.p.gamma > 0 else 0.0
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
         if self.p.reach_weight > 0:

@@ -139,6 +139,11 @@ class Rasteriser:
             raise InputError(f"rasterise: expected ({self.points}, 2) pixel positions, got {u.shape}")
         # far-off or non-finite points (behind the camera) clamped a few images away: the spans stay short
         np.clip(np.nan_to_num(u, nan=-1e6, posinf=1e6, neginf=-1e6), -4.0 * self.width, 5.0 * self.width, out=self._uv)
+        return self.fill_projected()
+
+    def fill_projected(self) -> np.ndarray:
+        """The filled image for the pixel positions already in the point buffer (`__call__`
+        puts them there; tasks/body/kernels.py projects into it directly)."""
         x, y, w, h = self.box
         self.image[y:y + h, x:x + w] = 0  # everything else is still clear
         self._box[:] = (self.width, self.height, -1, -1)
