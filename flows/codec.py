@@ -72,3 +72,12 @@ def decode(art: Artifact, target: Any = Any) -> Any:
         value = art.attrs.get("value")
         return value if target is Any else TypeAdapter(target).validate_python(value)
     raise ValueError(f"artifact of unknown kind {kind!r}")
+
+
+def decode_fields(attrs: dict[str, Any]) -> dict[str, Any]:
+    """The JSON fields of a dataclass or dict artifact from its attributes alone (its arrays
+    left in the store): what metrics and flags read of large per-frame outputs."""
+    kind = attrs.get("kind")
+    if kind not in ("dataclass", "dict"):
+        raise ValueError(f"artifact of kind {kind!r} has no fields to read apart from its arrays")
+    return dict(attrs.get("fields", {}))

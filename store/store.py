@@ -287,6 +287,14 @@ class Store:
         attrs, arrays = zarr_sync(_read_group(self._zarr_store(self._cas_path(digest), read_only=True)))
         return Artifact(arrays=arrays, attrs=attrs.get("reclothe", {}).get("attrs", {}))
 
+    def read_attrs(self, digest: str) -> dict[str, Any]:
+        """The JSON attributes of content `digest`, without reading its arrays (a 1080p warp
+        field is ~16 MB; its scores are a few numbers)."""
+        if not self.has_content(digest):
+            raise StoreError(f"content {digest} is not in the store {self.url} (was it garbage-collected?)")
+        attrs = zarr_sync(_read_attrs(self._zarr_store(self._cas_path(digest), read_only=True)))
+        return attrs.get("reclothe", {}).get("attrs", {})
+
     def iter_contents(self) -> Iterator[str]:
         for shard in self._listdir(self._p("cas")):
             for name in self._listdir(self._p("cas", shard)):
@@ -396,6 +404,11 @@ async def _read_group(zstore: Any) -> tuple[dict[str, Any], dict[str, np.ndarray
     async for name, arr in group.arrays():
         arrays[name] = np.asarray(await arr.getitem(Ellipsis))
     return dict(group.attrs), arrays
+
+
+async def _read_attrs(zstore: Any) -> dict[str, Any]:
+    group = await zarr.api.asynchronous.open_group(store=zstore, mode="r")
+    return dict(group.attrs)
 
 
 def _async(fs: Any) -> Any:

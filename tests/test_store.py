@@ -47,6 +47,35 @@ def test_round_trip_keeps_dtype_shape_values_and_attrs(store):
     assert store.producers(art.digest) == [key]
 
 
+def test_fields_read_without_the_arrays(store):
+    """A dataclass output's scores come back from its attributes alone, equal to those of the
+    full read; its arrays' chunks are not opened (they are deleted here first)."""
+    import dataclasses
+    import shutil
+
+    from flows.codec import decode, decode_fields, encode
+
+    @dataclasses.dataclass
+    class Scored:
+        field: np.ndarray
+        outside: float
+        frame: int
+        flagged: str
+
+    art = encode(Scored(field=np.random.default_rng(1).normal(size=(64, 64, 2)).astype(np.float32), outside=0.25, frame=7, flagged=""))
+    key = "b" * 64
+    store.put(_manifest(key, art), {"out": art})
+    full = decode(store.read(art.digest), Scored)
+    fields = decode_fields(store.read_attrs(art.digest))
+    assert fields == {"outside": full.outside, "frame": full.frame, "flagged": full.flagged}
+    shutil.rmtree(os.path.join(store._cas_path(art.digest), "field"))
+    assert decode_fields(store.read_attrs(art.digest)) == fields
+    with pytest.raises(ValueError, match="ndarray"):
+        decode_fields(encode(np.zeros(3)).attrs)
+    with pytest.raises(StoreError, match="not in the store"):
+        store.read_attrs("0" * 64)
+
+
 def test_lookup_of_unknown_key_is_none_and_bad_keys_are_refused(store):
     assert store.lookup("b" * 64) is None
     with pytest.raises(ValueError, match="64 lowercase hex"):

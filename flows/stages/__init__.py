@@ -7,7 +7,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from flows.codec import decode
+from flows.codec import decode, decode_fields
 from flows.graph import Graph, Node, Out
 from flows.run import Runner, RunResult
 from flows.sequences import Sequence
@@ -102,3 +102,8 @@ class Context:
 
     def read(self, ref: Out, target: Any = Any) -> Any:
         return decode(self.store.read(self.result.digests[ref.node][ref.output]), target)
+
+    def fields(self, ref: Out) -> dict[str, Any]:
+        """The JSON fields (scores, counts, flags) of a dataclass or dict output, without
+        reading its arrays."""
+        return decode_fields(self.store.read_attrs(self.result.digests[ref.node][ref.output]))

@@ -6,6 +6,7 @@ rendered under the recovered lights (parallel) -> a contact sheet of the layer o
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Any
 
@@ -179,9 +180,9 @@ def flags(ctx: Context) -> list[str]:
     bad = []
     for f, ref in sorted(o["states"].items()):
         if ref.node in ctx.result.digests:
-            s: ClothState = ctx.read(ref, ClothState)
-            if s.flagged:
-                bad.append(f"{f} ({s.flagged})")
+            flagged = ctx.fields(ref)["flagged"]
+            if flagged:
+                bad.append(f"{f} ({flagged})")
     if bad:
         shown = ", ".join(bad[:6]) + (" ..." if len(bad) > 6 else "")
         notes.append(f"cloth: {len(bad)} frame(s) failed a quality check: {shown}")
@@ -204,7 +205,7 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     trimesh.Trimesh(s0.positions, g.faces, process=False).export(d / "garment_first.ply")
     quality = {}
     for f, ref in sorted(o["states"].items()):
-        s: ClothState = ctx.read(ref, ClothState)
+        s = SimpleNamespace(**ctx.fields(ref))  # the quality checks, not the vertices
         quality[str(f)] = {"inside_frac": s.inside_frac, "stretch_max": s.stretch_max, "stretch_p99": s.stretch_p99,
                            "stretch_mean": s.stretch_mean,
                            "kinetic_j": round(s.kinetic, 6), "flagged": s.flagged}
@@ -215,7 +216,7 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
 
 def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     frames = o["frames"]
-    states = [ctx.read(o["states"][f], ClothState) for f in frames]
+    states = [SimpleNamespace(**ctx.fields(o["states"][f])) for f in frames]
     g: Garment = ctx.read(o["garment"], Garment)
     sim_s = ctx.wall_s([o["states"][f] for f in frames[1:]])
     render_s = ctx.wall_s([o["layers"][f] for f in frames])

@@ -18,6 +18,7 @@ PNGs per frame), composite/ (contact sheet, alignment sheet), report.json and re
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -183,8 +184,9 @@ def add_eval(ctx: Context, cl: dict[str, Any], out: dict[str, Any]) -> None:
     out["scores"], out["jitter"] = scores, jitter
 
 
-def _warps(ctx: Context, o: dict[str, Any]) -> list[WarpField]:
-    return [ctx.read(o["warps"][f], WarpField) for f in o["frames"]]
+def _warps(ctx: Context, o: dict[str, Any]) -> list[SimpleNamespace]:
+    # their scores only: the fields themselves are ~16 MB a 1080p frame
+    return [SimpleNamespace(**ctx.fields(o["warps"][f])) for f in o["frames"]]
 
 
 def metrics(ctx: Context) -> dict[str, float] | None:
@@ -196,7 +198,7 @@ def metrics(ctx: Context) -> dict[str, float] | None:
 
     ob, om, oa = mean("outside_before"), mean("outside_motion"), mean("outside_after")
     bb, bm, ba = mean("boundary_before"), mean("boundary_motion"), mean("boundary_after")
-    comps = [ctx.read(o["composites"][f], CompositeFrame) for f in o["frames"]]
+    comps = [SimpleNamespace(**ctx.fields(o["composites"][f])) for f in o["frames"]]
     m: dict[str, float] = {
         "frames": len(o["frames"]),
         "fit_keyframes": len(o["keyframes"]),
@@ -232,8 +234,8 @@ def flags(ctx: Context) -> list[str]:
     worse = []
     for f, ref in o["warps"].items():
         if ref.node in ctx.result.digests:
-            w = ctx.read(ref, WarpField)
-            if w.outside_after > w.outside_before + 0.02:
+            w = ctx.fields(ref)
+            if w["outside_after"] > w["outside_before"] + 0.02:
                 worse.append(f)
     if worse:
         notes.append(f"composite: the warp made the fit worse at {len(worse)} frame(s) ({', '.join(map(str, worse[:8]))}"

@@ -68,6 +68,12 @@ def _kernel():
             w = img.shape[1]
             y0 = wp.max(int(wp.ceil(wp.min(wp.min(a[1], b[1]), c[1]) - 0.5)), 0)
             y1 = wp.min(int(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5)), h - 1)
+            # the filled pixels' bounding box (x min, y min, x max, y max): this triangle's, then
+            # merged into the image's once (atomics per row cost more than the fill)
+            bx0 = int(w)
+            by0 = int(h)
+            bx1 = int(-1)
+            by1 = int(-1)
             for y in range(y0, y1 + 1):
                 py = float(y) + 0.5
                 span = wp.vec2(1.0e30, -1.0e30)
@@ -76,13 +82,18 @@ def _kernel():
                 span = widen(c, a, py, span)
                 x0 = wp.max(int(wp.ceil(span[0] - 0.5)), 0)
                 x1 = wp.min(int(wp.floor(span[1] - 0.5)), w - 1)
-                if x0 <= x1:  # the filled pixels' bounding box: x min, y min, x max, y max
-                    wp.atomic_min(box, 0, x0)
-                    wp.atomic_min(box, 1, y)
-                    wp.atomic_max(box, 2, x1)
-                    wp.atomic_max(box, 3, y)
+                if x0 <= x1:
+                    bx0 = wp.min(bx0, x0)
+                    by0 = wp.min(by0, y)
+                    bx1 = wp.max(bx1, x1)
+                    by1 = wp.max(by1, y)
                 for x in range(x0, x1 + 1):
                     img[y, x] = wp.uint8(1)
+            if bx1 >= 0:
+                wp.atomic_min(box, 0, bx0)
+                wp.atomic_min(box, 1, by0)
+                wp.atomic_max(box, 2, bx1)
+                wp.atomic_max(box, 3, by1)
 
         _KERNEL = fill
     return _KERNEL
