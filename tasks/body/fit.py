@@ -284,11 +284,11 @@ class Target:
         uv, _ = self.view.project(points)
         return r(uv)
 
-    def last_mismatch(self) -> tuple[int, tuple[int, int, int, int]]:
-        """(E_s, bounding box (x, y, w, h)) of the silhouette the last `silhouette` call filled:
-        the pixels where it and the mask differ, counted in the window of their two boxes
-        (outside it both are empty)."""
-        r = self._raster
+    def last_mismatch(self, raster: Rasteriser | None = None) -> tuple[int, tuple[int, int, int, int]]:
+        """(E_s, bounding box (x, y, w, h)) of the silhouette the last `silhouette` call filled
+        (or `raster` last filled): the pixels where it and the mask differ, counted in the
+        window of their two boxes (outside it both are empty)."""
+        r = raster if raster is not None else self._raster
         if r is None:
             raise InputError("Target.last_mismatch: no silhouette has been filled yet")
         rows, cols = r.roi(self.rect)
@@ -464,7 +464,8 @@ class PoseEnergy:
             t = t + [0, 0, lift]
         posed = Posed(joints=k.joints, proxy=k.proxy, cap_p0=k.cap_p0, cap_p1=k.cap_p1, rot=k.rot)
         sil = k.fill()
-        e_s, (sx, sy, sw, sh) = self.target.last_mismatch()
+        # the kernels' own rasteriser: another mesh's `silhouette` call may have replaced the target's since
+        e_s, (sx, sy, sw, sh) = self.target.last_mismatch(k.raster)
         e_s = float(e_s)
         e_t = 0.0
         if self.x_ref is not None and self.p.beta > 0:
