@@ -433,12 +433,17 @@ class PoseEnergy:
         self._memo.clear()
         return self.anchors
 
-    def pose(self, x: np.ndarray):
+    def _pinned(self, x: np.ndarray) -> np.ndarray:
+        """x as float64 with the pinned parameters set (a copy where any are)."""
         x = np.asarray(x, np.float64)
         if self.fixed:
             x = x.copy()
             for i, v in self.fixed.items():
                 x[i] = v
+        return x
+
+    def pose(self, x: np.ndarray):
+        x = self._pinned(x)
         t, r = self.space.to_pose(x, 0.0)
         posed = self.poser.pose(t, r)
         if self.space.floor:
@@ -452,11 +457,7 @@ class PoseEnergy:
         """(E, E_s, E_t, E_i, model silhouette) at parameters x; the silhouette is a buffer
         the next call overwrites. Posed as `pose` does, in the kernels of tasks/body/kernels.py."""
         self.evals += 1
-        x = np.asarray(x, np.float64)
-        if self.fixed:
-            x = x.copy()
-            for i, v in self.fixed.items():
-                x[i] = v
+        x = self._pinned(x)
         t, r = self.space.to_pose(x, 0.0)
         k = self.kernel
         lift = k.pose(t, r)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.errors import InputError
 from tasks.body.joints import PARENTS, J
 
 _KERNELS = None
@@ -149,6 +150,8 @@ class KernelPoser:
         self.floor = bool(floor)
         self.raster = raster
         P, C = len(poser.proxy_rest), len(poser.c0)
+        if raster is not None and raster.points != P:  # the projection writes P points into its buffer
+            raise InputError(f"KernelPoser: the rasteriser takes {raster.points} points, the proxy has {P}")
         w = poser.proxy_w
         nz = [np.flatnonzero(row) for row in w]
         start = np.zeros(P + 1, np.int32)
@@ -193,8 +196,6 @@ class KernelPoser:
             self._project = wp.launch(lift_project, dim=P, device="cpu", record_cmd=True, inputs=[
                 a_proxy, a_zmin, int(self.floor), wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()),
                 -4.0 * raster.width, 5.0 * raster.width, raster._w[0]])
-        if raster is not None and raster.points != P:
-            raise ValueError(f"KernelPoser: the rasteriser takes {raster.points} points, the proxy has {P}")
 
     def pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> float:
         """Pose (and, with a rasteriser, project) the proxy; returns the floor's lift [m] (0

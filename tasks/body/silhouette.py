@@ -69,7 +69,7 @@ def _kernel():
             y0 = wp.max(int(wp.ceil(wp.min(wp.min(a[1], b[1]), c[1]) - 0.5)), 0)
             y1 = wp.min(int(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5)), h - 1)
             # the filled pixels' bounding box (x min, y min, x max, y max): this triangle's, then
-            # merged into the image's once (atomics per row cost more than the fill)
+            # merged into the image's, once per triangle instead of once per row
             bx0 = int(w)
             by0 = int(h)
             bx1 = int(-1)
