@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 #: The procedural garments generated from the body's rest pose, and the shirt newton ships.
 BUILTIN_GARMENTS: dict[str, str] = {
@@ -76,7 +76,23 @@ class ClothSpec(_Model):
 
     garment: GarmentSpec = GarmentSpec()
     geometry: Literal["fitted", "truth"] = "fitted"
-    settle_frames: int = Field(default=25, ge=1, le=500, description="frames to drape in the rest pose, then as many to blend into the first frame's pose")
+    settle_frames: int = Field(default=25, ge=1, le=500, description=(
+        "frames to drape in the rest pose, then as many to blend into the pose of the frame a simulation window starts from"))
+    window: int | None = Field(default=40, ge=2, description=(
+        "frames each simulation window shows. Every window starts from the garment draped onto the body `preroll` frames "
+        "before its first frame, so windows simulate in parallel and a pose edit re-simulates only the windows whose "
+        "frames it changes, not the rest of the sequence (None: one simulation over the whole sequence, as in the thesis)"))
+    preroll: int = Field(default=10, ge=0, description=(
+        "frames a window simulates before the first frame it shows, so that the garment's swing has built up (not shown)"))
+    overlap: int = Field(default=6, ge=0, description=(
+        "frames over which a window hands over to the next: the first `overlap` frames of a window mix the two "
+        "simulations, the later one's share rising linearly (0: a hard cut)"))
+
+    @model_validator(mode="after")
+    def _windows(self) -> "ClothSpec":
+        if self.window is not None and self.overlap >= self.window:
+            raise ValueError(f"cloth.overlap ({self.overlap} frames) must be shorter than cloth.window ({self.window} frames)")
+        return self
 
     @field_validator("garment", mode="before")
     @classmethod

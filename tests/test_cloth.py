@@ -151,6 +151,54 @@ def test_strain_limiting_keeps_the_shirt_from_stretching_with_the_skin(rig, coar
     assert worst[0.1] < 0.105 and worst[None] > 0.2, worst  # measured: 0.100 (the cap) vs 0.300
 
 
+def test_simulation_windows_cover_every_frame_once_with_their_preroll_and_overlap():
+    from flows.stages.cloth import plan_windows
+
+    plan = plan_windows(299, 40, 10, 6)
+    assert [s for s, _, _ in plan] == list(range(0, 299, 40)) and plan[0][1] == 0 and plan[-1][2] == 299
+    for (s, lead, end), (s2, _, _) in zip(plan, plan[1:]):
+        assert lead == max(0, s - 10) and end == s2 + 6  # the next window's first 6 frames are simulated by both
+    assert plan_windows(10, None, 3, 2) == [(0, 0, 10)] == plan_windows(10, 10, 3, 2)
+    assert plan_windows(45, 40, 10, 6) == [(0, 0, 45)]  # a last window no longer than the overlap joins the one before
+    assert plan_windows(4, 2, 5, 1) == [(0, 0, 3), (2, 0, 4)]  # the preroll stops at the first frame
+    with pytest.raises(InputError, match="overlap"):
+        plan_windows(10, 4, 1, 4)
+    with pytest.raises(ValueError, match="shorter than cloth.window"):
+        ClothSpec(window=4, overlap=4)
+
+
+@pytest.mark.body
+def test_a_crossfade_mixes_two_windows_without_stretching_or_entering_the_body(rig, coarse_shirt):
+    from tasks.cloth.sim import ClothState, CrossfadeParams, crossfade, edge_stretch
+    from tasks.cloth.query import closest_points
+
+    body = _pose(rig, 0.0)
+    rng = np.random.default_rng(3)
+    x = coarse_shirt.vertices.astype(np.float64)
+
+    def state(pos):
+        return ClothState(pos.astype(np.float32), np.zeros_like(pos, np.float32), 5, 0, 0, 0, 0, 0, 1, "")
+
+    a = state(x + rng.normal(0, 0.003, x.shape))
+    b = state(x * np.array([1.04, 1.04, 1.0]) + rng.normal(0, 0.003, x.shape))  # wider: 4 % stretched
+    out = crossfade(a, b, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.25))
+    mix = 0.75 * a.positions.astype(np.float64) + 0.25 * b.positions
+    moved = np.linalg.norm(out.positions - mix, axis=1) > 1e-5
+    q = closest_points(rig.vertices, rig.faces, out.positions, 0.05)
+    assert not ((q.face >= 0) & (q.signed < -1e-4)).any()  # nothing left inside the skin
+    assert (q.signed[moved] > 0).all()  # what moved was inside and is now just outside
+    np.testing.assert_allclose(out.positions[~moved], mix[~moved], atol=1e-5)
+    worst = max(edge_stretch(coarse_shirt.vertices, s.positions, coarse_shirt.faces).max() for s in (a, b))
+    assert edge_stretch(coarse_shirt.vertices, mix, coarse_shirt.faces).max() <= worst + 1e-6
+    assert out.frame == 5 and out.inside_frac <= 0.01
+    same = crossfade(a, a, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.5))
+    q_a = closest_points(rig.vertices, rig.faces, a.positions, 0.05)
+    outside = (q_a.face < 0) | (q_a.signed > 0)
+    np.testing.assert_allclose(same.positions[outside], a.positions[outside], atol=1e-6)
+    with pytest.raises(InputError, match="crossfade at frame 5"):
+        crossfade(a, state(x[:10]), coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.5))
+
+
 @pytest.mark.body
 def test_a_body_that_jumps_gets_the_garment_put_back_on_it(rig, coarse_shirt):
     """A fitted body that jumps 1.5 m in one frame tears any garment; it is put back on the
@@ -302,8 +350,10 @@ def test_an_exploding_simulation_stops_with_the_frame_and_the_measure():
     torn = v * [5.0, 5.0, 1.0]
     with pytest.raises(SimulationExploded, match="frame 8: 0.5 % of the edges stretched beyond 400 % \\(> 300 %\\)"):
         assess(g, torn, np.zeros_like(v), body, faces, 8, None, 0.0, SimParams())
-    with pytest.raises(SimulationExploded, match="draping"):
-        assess(g, v, np.zeros_like(v), body, faces, -1, None, 50.0, SimParams())
+    with pytest.raises(SimulationExploded, match="while draping it at rest"):
+        assess(g, v, np.zeros_like(v), body, faces, -1, None, 50.0, SimParams(), draping=True)
+    with pytest.raises(SimulationExploded, match="while draping it onto frame 40's pose"):
+        assess(g, v, np.zeros_like(v), body, faces, 40, None, 50.0, SimParams(), draping=True)
     ok = assess(g, v * [1.2, 1.0, 1.0], np.zeros_like(v), body, faces, 9, None, 0.0, SimParams())
     assert ok.flagged == "max stretch 20%" and ok.inside_frac == 0.0
 
@@ -402,12 +452,20 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
 
     base = tiny(tmp_path, width=160, height=96, frames=4, fps=25.0,
                 motion=[{"t": 0.0, "preset": "mountain"}, {"t": 1.0, "preset": "arms_up"}])
-    cloth = ClothSpec(geometry="truth", settle_frames=2)
+    # two simulation windows: frames 0-1 and 2-3, the second simulated from frame 1 on, cross-faded at 2
+    cloth = ClothSpec(geometry="truth", settle_frames=2, window=2, preroll=1, overlap=1)
     seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"cloth": cloth}))
     st = Store(tmp_path / "st")
     with Runner(st, scheduler="sync") as r:
         ctx, summary = augment(seq, st, r, out_dir=tmp_path / "out")
     assert "cloth" in summary["stages"] and "body" in summary["stopped"]
+    o = ctx.outputs["cloth"]
+    assert o["windows"] == [(0, 0, 3), (2, 1, 4)] and o["states"][2].node == "cloth/blend/000002"
+    assert o["states"][3].node == "cloth/sim/w000002/000003" and o["states"][1].node == "cloth/sim/000001"
+    # the second window depends on no body before its lead frame: an edit there leaves it alone
+    up = set(ctx.graph.upstream(["cloth/sim/w000002/000003"]))
+    bodies = ctx.outputs["synth"]["bodies"]
+    assert bodies[1].node in up and bodies[0].node not in up and "cloth/rest" in up and "cloth/sim/000001" not in up
     d = tmp_path / "out" / "cloth"
     assert all((d / f).stat().st_size > 0 for f in ("garment.ply", "garment_first.ply", "quality.json", "cloth_sheet.png"))
     with Runner(st, scheduler="sync") as r:
@@ -427,7 +485,8 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
     # on the true body the reference is the unwarped composite: they differ only where the warp
     # pulled the garment's outline (its ease) onto the actor's
     assert mc["psnr_db"] > 20 and mc["ssim"] > 0.8 and mc["garment_iou_vs_reference"] > 0.7 and mc["frames"] == 4
-    assert mc["outside_frac_after"] < mc["outside_frac_before"] and "jitter_px_after" in mc
+    # (the true body's garment hugs the actor here: the warp finds little or nothing to pull, and must not make it worse)
+    assert mc["outside_frac_after"] <= mc["outside_frac_before"] and "jitter_px_after" in mc, json.dumps(mc)
     # a fit keyframe edit recomputes the composite's chains and frames, nothing upstream
     from schemas.edits import Edits, FitKeyframe
 
@@ -453,7 +512,8 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
         ctx2, _ = augment(seq2, st, r, out_dir=None)
     ran = set(ctx2.result.ran)
     assert any("/layer/" in n for n in ran) and "cloth/texture" in ran
-    assert not any(n.startswith(("synth/", "segment/", "cloth/sim/", "cloth/drape", "cloth/garment")) for n in ran)
+    assert not any(n.startswith(("synth/", "segment/", "cloth/sim/", "cloth/drape", "cloth/rest", "cloth/blend", "cloth/garment"))
+                   for n in ran)
 
 
 @pytest.mark.body

@@ -1,7 +1,11 @@
-"""Cloth stage: the garment built on the body at rest -> draped and blended into frame 0's pose
--> a chain of per-frame simulation nodes (a pose edit at frame t recomputes the chain from t
-on: a physical simulation depends on every frame before it) -> per-frame garment layers
-rendered under the recovered lights (parallel) -> a contact sheet of the layer over the frames."""
+"""Cloth stage: the garment built on the body at rest -> settled hanging on the rest body ->
+simulation windows, each a chain of per-frame simulation nodes that starts from that rest
+drape carried into the pose of its first frame (`cloth.preroll` frames before the frames it
+shows) and cross-fades into the next window over `cloth.overlap` frames -> per-frame garment
+layers rendered under the recovered lights (parallel) -> a contact sheet of the layer over the
+frames. A simulated frame depends on every frame before it in its window, and on none before
+the window's start: windows run in parallel, and a pose edit re-simulates only the windows
+whose frames it changes."""
 
 from __future__ import annotations
 
@@ -30,7 +34,18 @@ from tasks.cloth.render import (
     render_garment,
     truth_lights,
 )
-from tasks.cloth.sim import ClothState, DrapeParams, EngineConfig, SimParams, drape, load_cloth_engine, simulate_frame
+from tasks.cloth.sim import (
+    ClothState,
+    CrossfadeParams,
+    DrapeParams,
+    EngineConfig,
+    SimParams,
+    crossfade,
+    load_cloth_engine,
+    pose_in,
+    settle_at_rest,
+    simulate_frame,
+)
 
 STAGE = "cloth"
 ENGINE = Resource(load_cloth_engine, EngineConfig(), packages=("newton", "warp-lang"))
@@ -111,18 +126,40 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     garment = garment_node(ctx, rig, tag)
     g = Out(garment.id)
     spec = ctx.seq.spec.cloth
-    first = frames[0]
-    d = ctx.add(Node(f"cloth/{tag}drape", drape, STAGE, inputs={"garment": g, "rig": rig, "first": bodies[first]},
-                     params=DrapeParams(sim=SimParams(frame=first, fps=fps), settle_frames=spec.settle_frames),
-                     resources={"engine": ENGINE}, frame=first))
-    states: dict[int, Out] = {first: Out(d.id)}
-    prev = first
-    for f in frames[1:]:
-        n = ctx.add(Node(f"cloth/{tag}sim/{f:06d}", simulate_frame, STAGE,
-                         inputs={"state": states[prev], "garment": g, "rig": rig, "before": bodies[prev], "after": bodies[f]},
-                         params=SimParams(frame=f, fps=fps), resources={"engine": ENGINE}, frame=f))
-        states[f] = Out(n.id)
-        prev = f
+    sim = SimParams(fps=fps)
+    drape_p = DrapeParams(sim=sim, settle_frames=spec.settle_frames)
+    rest = ctx.add(Node(f"cloth/{tag}rest", settle_at_rest, STAGE, inputs={"garment": g, "rig": rig}, params=drape_p,
+                        resources={"engine": ENGINE}))
+    states: dict[int, Out] = {}  # what each frame shows
+    chains: list[dict[int, Out]] = []  # every window's simulated frames
+    plan = plan_windows(len(frames), spec.window, spec.preroll, spec.overlap)
+    for k, (show, lead, end) in enumerate(plan):
+        f0 = frames[lead]
+        name = f"cloth/{tag}drape" if k == 0 else f"cloth/{tag}drape/{f0:06d}"
+        d = ctx.add(Node(name, pose_in, STAGE, inputs={"rest": Out(rest.id), "garment": g, "rig": rig, "first": bodies[f0]},
+                         params=drape_p.model_copy(update={"sim": sim.model_copy(update={"frame": f0})}),
+                         resources={"engine": ENGINE}, frame=f0))
+        if k == 0:
+            first_drape = Out(d.id)
+        chain = {f0: Out(d.id)}
+        prefix = f"cloth/{tag}sim/" if k == 0 else f"cloth/{tag}sim/w{frames[show]:06d}/"
+        for prev, f in zip(frames[lead:end - 1], frames[lead + 1:end]):
+            n = ctx.add(Node(f"{prefix}{f:06d}", simulate_frame, STAGE,
+                             inputs={"state": chain[prev], "garment": g, "rig": rig, "before": bodies[prev], "after": bodies[f]},
+                             params=sim.model_copy(update={"frame": f}), resources={"engine": ENGINE}, frame=f))
+            chain[f] = Out(n.id)
+        chains.append(chain)
+        upto = plan[k + 1][0] if k + 1 < len(plan) else len(frames)
+        for i in range(show, upto):
+            f = frames[i]
+            if k and i - show < spec.overlap and f in chains[k - 1]:
+                w = (i - show + 1) / (spec.overlap + 1)
+                n = ctx.add(Node(f"cloth/{tag}blend/{f:06d}", crossfade, STAGE,
+                                 inputs={"earlier": chains[k - 1][f], "later": chain[f], "garment": g, "rig": rig, "body": bodies[f]},
+                                 params=CrossfadeParams(frame=f, weight=w, sim=sim), frame=f))
+                states[f] = Out(n.id)
+            else:
+                states[f] = chain[f]
     layers: dict[int, Out] = {}
     camera = ing["camera"]
     texture = texture_node(ctx, tag)
@@ -145,8 +182,30 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         previews.append(Out(n.id))
     sheet = ctx.add(Node(f"cloth/{tag}sheet", contact_sheet, STAGE, inputs={"frames": previews},
                          params=ContactSheetParams(labels=tuple(shown))))
-    return {"geometry": which, "frames": frames, "garment": g, "rig": rig, "drape": Out(d.id), "states": states,
+    return {"geometry": which, "frames": frames, "garment": g, "rig": rig, "drape": first_drape, "states": states, "chains": chains,
+            "windows": plan,
             "layers": layers, "sheet": Out(sheet.id), "bodies": bodies}
+
+
+def plan_windows(n: int, window: int | None, preroll: int, overlap: int) -> list[tuple[int, int, int]]:
+    """The simulation windows over `n` frames (positions 0..n-1): a list of (show, lead, end),
+    window k showing positions show_k .. show_{k+1} - 1 (the last: .. n - 1) and simulating
+    lead_k .. end_k - 1, where lead_k = show_k - `preroll` (0 for the first window, which
+    starts at the first frame) and end_k = show_{k+1} + `overlap` (n for the last). Windows are
+    `window` frames long; a last window no longer than the overlap joins the one before.
+    `window` None, or no shorter than `n`: one window over everything."""
+    if n < 1:
+        raise InputError(f"plan_windows: {n} frames, expected at least 1")
+    if preroll < 0 or overlap < 0 or (window is not None and not 0 <= overlap < window):
+        raise InputError(f"plan_windows: window {window}, preroll {preroll}, overlap {overlap}: expected "
+                         "preroll >= 0 and 0 <= overlap < window")
+    if window is None or window >= n:
+        return [(0, 0, n)]
+    shows = list(range(0, n, window))
+    if len(shows) > 1 and n - shows[-1] <= overlap:
+        shows.pop()
+    return [(s, 0 if k == 0 else max(0, s - preroll), min(n, shows[k + 1] + overlap) if k + 1 < len(shows) else n)
+            for k, s in enumerate(shows)]
 
 
 def build(ctx: Context) -> bool:
@@ -168,15 +227,19 @@ def build(ctx: Context) -> bool:
 
 
 def flags(ctx: Context) -> list[str]:
-    """Frames that failed a quality check (penetration, stretch, energy spike), and where the
-    simulation will be recomputed from (an edit at frame t invalidates every frame after it)."""
+    """Frames that failed a quality check (penetration, stretch, energy spike), and which
+    simulation windows will be recomputed (an edit at frame t invalidates the frames after it in
+    the windows that simulate t)."""
     o = ctx.outputs[STAGE]
     notes = []
-    done = [f for f in o["frames"] if o["states"][f].node in ctx.result.digests]
-    todo = [f for f in o["frames"] if o["states"][f].node not in ctx.result.digests]
-    if done and todo:
-        notes.append(f"cloth: the simulation runs again from frame {todo[0]} on ({len(todo)} frame(s)): each simulated "
-                     f"frame depends on every frame before it; {len(done)} earlier frame(s) are reused")
+    frames = o["frames"]
+    redo = [[f for f in frames[lead:end] if chain[f].node not in ctx.result.digests]
+            for (_show, lead, end), chain in zip(o["windows"], o["chains"])]
+    redo = [todo for todo in redo if todo]
+    if redo and any(ref.node in ctx.result.digests for chain in o["chains"] for ref in chain.values()):
+        spans = ", ".join(f"{todo[0]}-{todo[-1]}" for todo in redo)
+        notes.append(f"cloth: {len(redo)} of {len(o['windows'])} simulation window(s) run again (frames {spans}): a "
+                     "simulated frame depends on every frame before it in its window; the other windows are reused")
     bad = []
     for f, ref in sorted(o["states"].items()):
         if ref.node in ctx.result.digests:
@@ -218,12 +281,15 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     frames = o["frames"]
     states = [SimpleNamespace(**ctx.fields(o["states"][f])) for f in frames]
     g: Garment = ctx.read(o["garment"], Garment)
-    sim_s = ctx.wall_s([o["states"][f] for f in frames[1:]])
+    sims = [ref for chain in o["chains"] for ref in list(chain.values())[1:]]  # the simulated frames, not the drapes
+    sim_s = ctx.wall_s(sims)
     render_s = ctx.wall_s([o["layers"][f] for f in frames])
     inside = np.array([s.inside_frac for s in states])
     stretch = np.array([s.stretch_max for s in states])
     return {
         "frames": len(frames),
+        "windows": len(o["windows"]),
+        "simulated_frames": sum(len(c) for c in o["chains"]),
         "garment_vertices": int(len(g.vertices)),
         "penetration_frac_max": round(float(inside.max()), 6),
         "penetration_frac_mean": round(float(inside.mean()), 6),

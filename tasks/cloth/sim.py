@@ -596,8 +596,9 @@ def vertex_masses(garment: Garment) -> np.ndarray:
 
 
 def assess(garment: Garment, x: np.ndarray, v: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray,
-           frame: int, previous_kinetic: float | None, speed: float, params: SimParams) -> ClothState:
-    """The state with its quality checks; raises SimulationExploded instead of returning garbage."""
+           frame: int, previous_kinetic: float | None, speed: float, params: SimParams, draping: bool = False) -> ClothState:
+    """The state with its quality checks; raises SimulationExploded instead of returning garbage
+    (`draping`: the state ends a drape onto `frame`'s pose, -1 the rest pose; its message says so)."""
     stretch = edge_stretch(garment.vertices, x, garment.faces)
     smax = float(stretch.max()) if len(stretch) else 0.0
     finite = bool(np.isfinite(x).all() and np.isfinite(v).all())
@@ -606,7 +607,8 @@ def assess(garment: Garment, x: np.ndarray, v: np.ndarray, body_vertices: np.nda
         what = ("non-finite positions" if not finite else
                 f"0.5 % of the edges stretched beyond {100 * torn:.0f} % (> {100 * params.explode_stretch:.0f} %)"
                 if torn > params.explode_stretch else f"a vertex at {speed:.1f} m/s > {params.explode_speed}")
-        where = f"at frame {frame}" if frame >= 0 else "while draping it onto the first frame's pose"
+        where = (f"at frame {frame}" if not draping else "while draping it at rest" if frame < 0
+                 else f"while draping it onto frame {frame}'s pose")
         raise SimulationExploded(f"the cloth simulation exploded {where}: {what}; nothing was written for it "
                                  "(more substeps, or check the body's motion there)")
     q = closest_points(body_vertices, body_faces, x, radius=0.05)
@@ -629,10 +631,10 @@ def assess(garment: Garment, x: np.ndarray, v: np.ndarray, body_vertices: np.nda
 # --------------------------------------------------------------------------------------
 # tasks
 class DrapeParams(TaskParams):
-    """Drape at rest, then blend into the first frame's pose."""
+    """Drape at rest, then blend into a frame's pose."""
 
     sim: SimParams = SimParams()
-    settle_frames: int = Field(default=25, ge=1, le=500, description="frames in the rest pose, then as many blending into frame 0's pose")
+    settle_frames: int = Field(default=25, ge=1, le=500, description="frames in the rest pose, then as many blending into the frame's pose")
 
 
 def substeps_for(params: SimParams) -> int:
@@ -645,40 +647,102 @@ def _slerp_pose(rotvecs: np.ndarray, a: float) -> np.ndarray:
     return np.asarray(rotvecs, np.float64) * a
 
 
-@task(version=1, libraries=("newton", "warp-lang"))
-def drape(garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, params: DrapeParams) -> ClothState:
-    """The garment settled on the body at frame 0: `settle_frames` frames hanging on the body at
-    rest (damped), then as many frames in which the body blends from rest into `first`'s pose
-    (root motion included), then a last correction onto `first`'s own vertices (its skinning
-    can differ from the rig's by millimetres).
+def _rest_body(rig: Rig) -> np.ndarray:
+    """(V, 3) float32 [m]: the rig's body in its rest pose at the origin."""
+    return Poser(rig).full(np.zeros(3), np.zeros((len(rig.heads), 3)))
 
-    `first` is the body of the first frame (fields vertices (V, 3), root_translation (3,),
-    rotvecs (J, 3)); the result is the state at frame index -1 (before frame 0's node)."""
+
+@task(version=1, libraries=("newton", "warp-lang"))
+def settle_at_rest(garment: Garment, rig: Rig, engine: ClothEngine, params: DrapeParams) -> ClothState:
+    """The garment hanging on the body in its rest pose (at the origin) for `settle_frames`
+    damped frames: where every drape starts (the first frame's and each simulation window's).
+    The result is a state at frame index -1."""
     p = params.sim
-    poser = Poser(rig)
-    root0 = np.zeros(3)
-    rest = poser.full(root0, np.zeros_like(np.asarray(first.rotvecs, np.float64)))
+    rest = _rest_body(rig)
     sim = engine.sim(garment, rig, p)
-    dt = 1.0 / p.fps
     x = garment.vertices.astype(np.float32)
     v = np.zeros_like(x)
-    # the body is placed where its rest pose stands relative to frame 0's root
+    speed = 0.0
     for _ in range(params.settle_frames):
-        x, v, _s = sim.advance(x, v, rest, rest, dt, substeps_for(p), damping=2.0)
-    prev = rest
+        x, v, speed = sim.advance(x, v, rest, rest, 1.0 / p.fps, substeps_for(p), damping=2.0)
+    return assess(garment, x, v, rest, rig.faces, -1, None, speed, p, draping=True)
+
+
+@task(version=1, libraries=("newton", "warp-lang"))
+def pose_in(rest: ClothState, garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, params: DrapeParams) -> ClothState:
+    """The garment settled at rest (`settle_at_rest`) carried onto `first`'s body: the rest body
+    and the garment moved rigidly to `first`'s root, then `settle_frames` frames in which the
+    body blends from rest into `first`'s pose (each joint's rotation scaled from 0, eased in and
+    out), then a last correction onto `first`'s own vertices (its skinning can differ from the
+    rig's by millimetres) and 3 damped frames on them.
+
+    `first`: the body of the frame (vertices (V, 3) [m], root_translation (3,) [m], rotvecs
+    (J, 3) [rad]); the result is the state at frame `params.sim.frame`."""
+    p = params.sim
+    if rest.positions.shape != garment.vertices.shape:
+        raise InputError(f"pose_in: the rest state has {rest.positions.shape} positions, the garment {garment.vertices.shape}")
+    poser = Poser(rig)
+    sim = engine.sim(garment, rig, p)
+    dt = 1.0 / p.fps
+    root = np.asarray(first.root_translation, np.float64)
+    # translation moves nothing physical: the settled garment goes with the body to its root
+    x = (rest.positions.astype(np.float64) + root).astype(np.float32)
+    v = rest.velocities.astype(np.float32)
     target = np.asarray(first.vertices, np.float32)
-    posed_first = poser.full(np.asarray(first.root_translation, np.float64), np.asarray(first.rotvecs, np.float64))
+    posed_first = poser.full(root, np.asarray(first.rotvecs, np.float64))
+    prev = poser.full(root, np.zeros_like(np.asarray(first.rotvecs, np.float64)))
     for k in range(1, params.settle_frames + 1):
-        a = k / params.settle_frames
-        s = 0.5 - 0.5 * np.cos(np.pi * a)  # ease in and out
-        root = np.asarray(first.root_translation, np.float64) * s
+        s = 0.5 - 0.5 * np.cos(np.pi * k / params.settle_frames)  # ease in and out
         body = poser.full(root, _slerp_pose(first.rotvecs, s)) + s * (target - posed_first)
         x, v, _s = sim.advance(x, v, prev, body, dt, substeps_for(p), damping=1.0)
         prev = body
-    for _ in range(3):  # let it come to rest on the first frame's body
+    speed = 0.0
+    for _ in range(3):  # let it come to rest on the frame's own body
         x, v, speed = sim.advance(x, v, prev, target, dt, substeps_for(p), damping=2.0)
         prev = target
-    return assess(garment, x, v, target, rig.faces, -1, None, speed, p)
+    return assess(garment, x, v, target, rig.faces, p.frame, None, speed, p, draping=True)
+
+
+def drape(garment: Garment, rig: Rig, first: PosedBody, engine: ClothEngine, params: DrapeParams) -> ClothState:
+    """`pose_in(settle_at_rest(...), ...)`: the garment draped onto `first`'s body in one call
+    (the stage runs the two as nodes, so that every simulation window shares the rest drape)."""
+    return pose_in(settle_at_rest(garment, rig, engine, params), garment, rig, first, engine, params)
+
+
+class CrossfadeParams(TaskParams):
+    """Where one simulation window hands over to the next."""
+
+    frame: int = Field(description="the frame (bookkeeping; in the key)")
+    weight: float = Field(gt=0, lt=1, description="the later window's share of the positions and velocities")
+    sim: SimParams = SimParams()
+
+
+@task(version=1, libraries=("warp-lang",))
+def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig, body: PosedBody,
+              params: CrossfadeParams) -> ClothState:
+    """The garment at a frame two simulation windows both simulated: their positions and
+    velocities mixed, `weight` of the later one's, then the vertices the mix left inside the
+    body put back on its skin `sim.push_gap` out. The mix of two states is never stretched more
+    than the more stretched of them (every edge vector is the same mix of theirs). Quality
+    checks as for a simulated frame, without the kinetic-energy spike test (the mix has no
+    predecessor of its own)."""
+    n = garment.vertices.shape
+    if earlier.positions.shape != n or later.positions.shape != n:
+        raise InputError(f"crossfade at frame {params.frame}: the states have {earlier.positions.shape} and "
+                         f"{later.positions.shape} positions, the garment {n}")
+    b = np.asarray(body.vertices, np.float32)
+    if b.shape != (len(rig.vertices), 3):
+        raise InputError(f"crossfade at frame {params.frame}: the body must have ({len(rig.vertices)}, 3) vertices, got {b.shape}")
+    w = params.weight
+    x = (1.0 - w) * earlier.positions.astype(np.float64) + w * later.positions.astype(np.float64)
+    v = (1.0 - w) * earlier.velocities.astype(np.float64) + w * later.velocities.astype(np.float64)
+    gap = params.sim.push_gap
+    if gap is not None:
+        c = closest_points(b, rig.faces, x, radius=0.05)
+        inside = (c.face >= 0) & (c.signed < 0)
+        x[inside] = c.point[inside] + gap * c.normal[inside]
+    speed = float(np.sqrt((v ** 2).sum(1).max())) if len(v) else 0.0
+    return assess(garment, x, v, b, rig.faces, params.frame, None, speed, params.sim)
 
 
 @task(version=1, libraries=("newton", "warp-lang"))
@@ -714,5 +778,5 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
         return dataclasses.replace(out, flagged="; ".join(f for f in (note, out.flagged) if f))
 
 
-__all__ = ["ClothEngine", "ClothState", "PosedBody", "DrapeParams", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
+__all__ = ["ClothEngine", "ClothState", "CrossfadeParams", "PosedBody", "DrapeParams", "crossfade", "pose_in", "settle_at_rest", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
            "StrainLimiter", "edge_stretch", "hold_up", "limit_strain", "load_cloth_engine", "simulate_frame", "vertex_masses"]
