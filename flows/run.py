@@ -275,6 +275,9 @@ class Runner:
         self.on_dashboard = on_dashboard
         self._executor: SyncExecutor | DaskExecutor | None = None
         self.recipes: dict[str, Recipe] = {}
+        #: nodes submitted by a run that returned at its `until` node and not finished yet, and their graph
+        self._flying: set[str] = set()
+        self._flying_graph: Graph | None = None
 
     def executor(self) -> SyncExecutor | DaskExecutor:
         if self._executor is None:
@@ -306,13 +309,27 @@ class Runner:
         *,
         progress: Progress | None = None,
         known: RunResult | None = None,
+        until: str | None = None,
     ) -> RunResult:
-        """Bring `targets` (default: every node) and their inputs into the store."""
+        """Bring `targets` (default: every node) and their inputs into the store.
+
+        `until`: return as soon as that node is done, leaving the nodes already submitted
+        running; the next call (with the same `known` result, on the grown graph) takes their
+        results as they come instead of submitting them again. What a stage must know to go on
+        (the composite its keyframes) then no longer waits for unrelated work (the garment's
+        simulation) to end before the stage's own nodes can join it."""
         t_start = time.perf_counter()
+        if self._flying and self._flying_graph is not graph:  # left by a build given up on: not this graph's
+            ex = self.executor()
+            ex.cancel()
+            while ex.pending():
+                ex.next_done()
+            self._flying.clear()
+        self._flying_graph = graph
         progress = progress or NoProgress()
         order = graph.upstream(targets) if targets is not None else list(graph.nodes)
         res = known if known is not None else RunResult()
-        todo = [nid for nid in order if nid not in res.digests]
+        todo = [nid for nid in order if nid not in res.digests and nid not in self._flying]
         res.total += len(todo)
         progress.start(len(todo))
         priority = critical_path_priority(graph, order)
@@ -325,7 +342,7 @@ class Runner:
                 dependents.setdefault(u, []).append(nid)
         ready = deque(nid for nid in todo if waiting[nid] == 0)
         failure: NodeFailed | None = None
-        in_flight = 0
+        in_flight = len(self._flying)
         where: dict[str, str] = {}
 
         def finish(nid: str, outputs: dict[str, str], hit: bool) -> None:
@@ -354,13 +371,15 @@ class Runner:
                     payload = payload_for(node, self.recipes[nid], key, res.digests, res.keys)
                     near = next((where[d.node] for d in node.deps() if d.node in where), None)
                     self.executor().submit(nid, payload, priority=priority[nid], near=near)
+                    self._flying.add(nid)
                     in_flight += 1
                 if failure is not None:
                     ready.clear()
-                if not in_flight:
+                if not in_flight or (until is not None and until in res.digests and failure is None):
                     break
                 nid, out, err = self.executor().next_done()
                 in_flight -= 1
+                self._flying.discard(nid)
                 if isinstance(err, Cancelled):
                     continue
                 if err is not None:
@@ -369,6 +388,8 @@ class Runner:
                         failure = NodeFailed(nid, err)
                         self.executor().cancel()
                         in_flight = self.executor().pending()
+                        if not in_flight:
+                            self._flying.clear()
                     continue
                 res.task_s += float(out.get("wall_s", 0.0))
                 res.exec_s += float(out.get("exec_s", 0.0))

@@ -91,6 +91,27 @@ def test_adding_a_keyframe_restarts_the_chain_there(store, runner):
     assert "toy/state/3" not in {d.node for d in chain_graph(8, e1)["toy/state/4"].deps()}
 
 
+def test_a_run_until_a_node_returns_early_and_the_next_run_takes_over_what_is_in_flight(store, tmp_path):
+    from flows.run import RunResult
+    from store import Store
+
+    g = chain_graph(6, Edits())
+    runner = Runner(store, scheduler="sync")
+    res = RunResult()
+    runner.run(g, known=res, until="toy/source/5")
+    assert "toy/source/5" in res.digests and "toy/state/5" not in res.digests  # the chain is still going
+    g.add(Node("toy/add/5", t.add, "toy", params=t.AddParams(k=1.0), inputs={"x": Out("toy/source/5")}, frame=5))
+    runner.run(g, known=res)
+    assert set(res.digests) == set(g.nodes) and res.computed == len(g) and sorted(res.ran) == sorted(g.nodes)  # each once
+    fresh = Runner(Store(tmp_path / "other"), scheduler="sync").run(g)
+    assert fresh.digests == res.digests
+    # a graph given up on while its nodes were in flight: the next graph's nodes of the same names are its own
+    half = RunResult()
+    runner.run(chain_graph(6, Edits(), decay=0.25), known=half, until="toy/source/5")
+    other = runner.run(chain_graph(6, Edits(), decay=0.75))
+    assert other.digests == Runner(Store(tmp_path / "third"), scheduler="sync").run(chain_graph(6, Edits(), decay=0.75)).digests
+
+
 def test_chain_order():
     assert chain_order([0, 1, 2, 3, 4, 5], [2, 4]) == [[2, 1, 0], [2, 3], [4, 5]]
     assert chain_order([0, 1, 2], []) == [[0, 1, 2]]

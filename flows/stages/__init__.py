@@ -56,11 +56,12 @@ class Context:
         """The decoded output of a node the graph needs to know to go on (e.g. a frame count).
         In run mode every node built so far runs with it, not only its ancestors: what does not
         lead to it (a garment's simulation while the composite waits for its keyframes, which
-        need the whole pose track) works beside its chain instead of after it."""
+        need the whole pose track) works beside its chain instead of after it, and goes on
+        running once the value is known, while the builder adds the nodes that needed it."""
         node = self.graph[node_id]
         if node_id not in self.result.digests:
             if self.mode == "run":
-                self.runner.run(self.graph, known=self.result, progress=self.progress)
+                self.runner.run(self.graph, known=self.result, progress=self.progress, until=node_id)
             elif not self._key_cached(node_id):
                 return None
         hint = typing.get_type_hints(node.task).get("return", Any)
