@@ -443,6 +443,16 @@ def test_a_hand_in_front_hides_the_garment():
 
 # --------------------------------------------------------------------------------------
 # the stage
+_METRIC_CALLS: list = []
+
+
+def _counted_cloth_metrics(ctx):
+    from flows.stages.cloth import metrics
+
+    _METRIC_CALLS.append(ctx)
+    return metrics(ctx)
+
+
 @pytest.mark.body
 def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_changed(tmp_path):
     from flows.pipeline import augment, evaluate
@@ -480,6 +490,19 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
     rep = json.loads((out / "report.json").read_text())
     assert rep["frames"] == 4 and rep["edited_frames"] == {"pose": 0, "warp": 0, "mask": 0} and rep["fit_keyframes"]["automatic"]
     assert rep["processing_cpu_min"]["cloth"] > 0 and "cloth" in rep["metrics"] and "composite" in rep["metrics"]
+    # the report's metrics are remembered under their inputs: the same results are not measured again
+    from flows.registry import STAGES
+    from flows.stages.composite import all_metrics
+
+    calls = _METRIC_CALLS
+    calls.clear()
+    stage = next(s for s in STAGES if s.name == "cloth")
+    counted = dataclasses.replace(stage, metrics=_counted_cloth_metrics)
+    first = all_metrics(ctx, [counted])
+    assert all_metrics(ctx, [counted]) == first == {"cloth": rep["metrics"]["cloth"]} and len(calls) == 1
+    respec = dataclasses.replace(ctx, seq=dataclasses.replace(seq, spec=seq.spec.model_copy(update={"cloth": cloth.model_copy(
+        update={"overlap": 0})})))
+    assert all_metrics(respec, [counted]) == first and len(calls) == 2  # another spec: measured again
     with Runner(st, scheduler="sync") as r:
         mc = evaluate(seq, st, r, stage="composite")
     # on the true body the reference is the unwarped composite: they differ only where the warp

@@ -17,6 +17,7 @@ PNGs per frame), composite/ (contact sheet, alignment sheet), report.json and re
 
 from __future__ import annotations
 
+import functools
 import json
 from types import SimpleNamespace
 from collections import defaultdict
@@ -26,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from flows.codec import decode
+from store.hashing import hash_struct
 from flows.graph import Node, Out
-from flows.media import write_mp4, write_png
+from flows.media import write_mp4s, write_png
 from flows.stages import Context
 from schemas.errors import InputError
 from tasks.cloth.render import GarmentLayer
@@ -283,6 +285,46 @@ def stage_minutes(ctx: Context) -> dict[str, float]:
     return {k: round(v / 60.0, 2) for k, v in per.items()}
 
 
+def all_metrics(ctx: Context, stages: Any) -> dict[str, dict[str, Any]]:
+    """Every built stage's metrics, each remembered in the store under a key of its code, the
+    sequence's spec and the results it can read (the stage's nodes, everything upstream of them
+    and the synthetic truth): a re-run after an edit recomputes only the metrics of the stages the
+    edit reached (a segmentation's boundary F over every frame takes ~10 s)."""
+    from flows.recipe import code_of
+    from flows.codehash import code_digest
+
+    memo_id = hash_struct("stage-metrics", ctx.seq.index_id)
+    memo = ctx.store.read_index(memo_id).get("stages", {})
+    truth = [nid for nid, n in ctx.graph.nodes.items() if n.stage == "synth"]
+    out: dict[str, dict[str, Any]] = {}
+    changed = False
+    for s in stages:
+        if s.metrics is None or s.name not in ctx.outputs:
+            continue
+        need = ctx.graph.upstream([nid for nid, n in ctx.graph.nodes.items() if n.stage == s.name] + truth)
+        key = None
+        if all(nid in ctx.result.digests for nid in need):
+            key = hash_struct("stage-metrics", s.name, code_digest(code_of(s.metrics)), ctx.seq.spec.model_dump(mode="json"),
+                              [(nid, ctx.result.keys.get(nid), ctx.result.digests[nid]) for nid in need])
+            hit = memo.get(s.name)
+            if hit is not None and hit.get("key") == key:
+                if hit["metrics"]:
+                    out[s.name] = hit["metrics"]
+                continue
+        try:
+            got = s.metrics(ctx)
+        except LookupError:  # a metric that needs nodes only `reclothe eval` builds
+            continue
+        if got:
+            out[s.name] = got
+        if key is not None:
+            memo[s.name] = {"key": key, "metrics": json.loads(json.dumps(got or {}))}
+            changed = True
+    if changed:
+        ctx.store.write_index(memo_id, {"sequence": ctx.seq.name, "stages": memo})
+    return out
+
+
 def report(ctx: Context, out_dir: Path) -> list[Path]:
     from flows.registry import STAGES
 
@@ -290,16 +332,7 @@ def report(ctx: Context, out_dir: Path) -> list[Path]:
     edits = ctx.seq.edits
     warp_frames = sorted({e.frame for e in edits.fit_keyframes} | {c.frame for c in edits.contour_pairs})
     minutes = stage_minutes(ctx)
-    stage_metrics: dict[str, Any] = {}
-    for s in STAGES:
-        if s.metrics is None or s.name not in ctx.outputs:
-            continue
-        try:
-            got = s.metrics(ctx)
-        except LookupError:  # a metric that needs nodes only `reclothe eval` builds
-            continue
-        if got:
-            stage_metrics[s.name] = got
+    stage_metrics = all_metrics(ctx, STAGES)
     rep = {
         "sequence": ctx.seq.name,
         "frames": len(o["frames"]),
@@ -356,17 +389,17 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     digest = {f: ctx.result.digests[o["composites"][f].node]["out"] for f in frames}
     src = {f: ctx.result.digests[ing["frames"][f].node][ing["frames"][f].output] for f in frames}
 
+    @functools.lru_cache(maxsize=4)  # the two videos are encoded in step: each composite is decoded once
     def load(d: str) -> np.ndarray:
         return decode(ctx.store.read(d), CompositeFrame).rgb
-
-    files = [write_mp4(out_dir / "augmented.mp4", [digest[f] for f in frames], load, fps)]
 
     def load_pair(d: str) -> np.ndarray:
         a, b = d.split("|")
         left = decode(ctx.store.read(a), np.ndarray)
         return side_by_side(left, load(b), width=min(960, left.shape[1]))
 
-    files.append(write_mp4(out_dir / "side_by_side.mp4", [f"{src[f]}|{digest[f]}" for f in frames], load_pair, fps))
+    files = write_mp4s([(out_dir / "augmented.mp4", [digest[f] for f in frames], load),
+                        (out_dir / "side_by_side.mp4", [f"{src[f]}|{digest[f]}" for f in frames], load_pair)], fps)
     masks = ctx.outputs["segment"]["masks"]
 
     def garment_png(f: int):
