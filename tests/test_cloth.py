@@ -476,6 +476,13 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
     up = set(ctx.graph.upstream(["cloth/sim/w000002/000003"]))
     bodies = ctx.outputs["synth"]["bodies"]
     assert bodies[1].node in up and bodies[0].node not in up and "cloth/rest" in up and "cloth/sim/000001" not in up
+    # `status` says which windows an edit makes run again
+    from flows.stages.cloth import flags
+
+    assert not any("run again" in n for n in flags(ctx))
+    stale = dataclasses.replace(ctx, result=dataclasses.replace(ctx.result, digests={
+        k: v for k, v in ctx.result.digests.items() if k != "cloth/sim/w000002/000003"}))
+    assert any(n.startswith("cloth: 1 of 2 simulation window(s) run again (frames 3-3)") for n in flags(stale))
     d = tmp_path / "out" / "cloth"
     assert all((d / f).stat().st_size > 0 for f in ("garment.ply", "garment_first.ply", "quality.json", "cloth_sheet.png"))
     with Runner(st, scheduler="sync") as r:
