@@ -218,3 +218,33 @@ def test_optional_inputs_decode_to_their_declared_type():
     assert _hint(hints, "x") is Thing and _hint(hints, "y") == list[Thing] and _hint(hints, "w") is int
     art = encode(Thing(np.arange(3)))
     assert isinstance(decode(art, _hint(hints, "x")), Thing)  # not a bare dict of fields
+
+
+def test_per_frame_values_are_remembered_under_the_digests_they_read(tmp_path):
+    """`Context.per_frame`: a frame whose inputs kept their digests is not computed again
+    (a report after an edit reads only the changed frames); a changed input is."""
+    from flows.graph import Out
+    from flows.sequences import Sequence
+    from flows.stages import Context
+    from schemas.sequence import SequenceSpec, VideoSource
+    from store import Store
+
+    store = Store(tmp_path / "store")
+    store.check_writable()
+    seq = Sequence(SequenceSpec(name="memo", source=VideoSource(path="clip.mp4")), tmp_path, Edits(), tmp_path / "e.yaml")
+    calls: list[int] = []
+
+    def square(f: int) -> dict:
+        calls.append(f)
+        return {"f": f, "sq": float(f * f)}
+
+    def run(digests: dict[int, str]) -> dict:
+        with Runner(store, scheduler="sync") as r:
+            ctx = Context(seq=seq, store=store, runner=r)
+            ctx.result.digests.update({f"n/{f}": {"out": d} for f, d in digests.items()})
+            return ctx.per_frame("squares", sorted(digests), lambda f: [Out(f"n/{f}")], square)
+
+    first = run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64})
+    assert first == {0: {"f": 0, "sq": 0.0}, 1: {"f": 1, "sq": 1.0}, 2: {"f": 2, "sq": 4.0}} and calls == [0, 1, 2]
+    assert run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2]  # all remembered
+    assert run({0: "a" * 64, 1: "d" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2, 1]  # frame 1's input changed

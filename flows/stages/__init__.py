@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 from flows.codec import decode, decode_fields
 from flows.graph import Graph, Node, Out
@@ -91,6 +91,34 @@ class Context:
             self.result.keys[nid] = key
             self.result.digests[nid] = ref.outputs
         return True
+
+    def per_frame(self, name: str, frames: list[int], refs: Callable[[int], list[Out]],
+                  compute: Callable[[int], Any]) -> dict[int, Any]:
+        """`{f: compute(f)}` for every frame, each value remembered in the store under the code of
+        `compute`'s module (and what it imports) and the digests of the results `refs(f)` names:
+        what the report reads per frame (a stage's metrics read a few 1080p masks for each) is
+        read again after an edit only for the frames the edit changed. Values must be JSON
+        (numbers, strings, lists, dicts); a changed `compute` module recomputes every frame."""
+        import json
+
+        from flows.codehash import code_digest, module_closure
+        from store.hashing import hash_struct
+
+        memo_id = hash_struct("frame-memo", self.seq.index_id, name)
+        code = code_digest(module_closure(compute.__module__))
+        old = self.store.read_index(memo_id)
+        had: dict[str, Any] = old.get("values", {}) if old.get("code") == code else {}
+        keep: dict[str, Any] = {}
+        out: dict[int, Any] = {}
+        for f in frames:
+            k = hash_struct("frame-memo", name, int(f), [self.result.digests[r.node][r.output] for r in refs(f)])
+            v = had.get(k)
+            if v is None:
+                v = json.loads(json.dumps(compute(f)))
+            keep[k] = out[f] = v
+        if keep != had:
+            self.store.write_index(memo_id, {"sequence": self.seq.name, "memo": name, "code": code, "values": keep})
+        return out
 
     def wall_s(self, refs: list[Out]) -> list[float]:
         """Seconds each node took when it was computed (0 where its manifest is unknown)."""

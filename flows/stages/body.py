@@ -305,34 +305,72 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     return [*files, d / "fit_sheet.png"]
 
 
-def _keypoint_px(cam: Camera, kps: dict[int, Keypoints], joints: dict[int, np.ndarray]) -> float | None:
-    """Median distance [px, source resolution] between the detected landmarks (visibility
-    >= 0.5) and the projections of the matching joints."""
+def _keypoint_dists(cam: Camera, frame: int, k: Keypoints, joints: np.ndarray) -> list[float]:
+    """Distances [px, source resolution] between a frame's detected landmarks (visibility
+    >= 0.5) and the projections of the matching joints (J, 3) [m]."""
     from tasks.body.joints import INDEX
     from tasks.body.keypoints import JOINT_LANDMARKS, joint_uv
     from tasks.body.silhouette import fit_view
 
     idx = [INDEX[j] for j, _ in JOINT_LANDMARKS]
-    d = []
-    for f, k in kps.items():
-        uv, vis = joint_uv(k)
-        proj, _ = fit_view(cam, f, cam.height).project(np.asarray(joints[f], np.float64)[idx])
-        d += list(np.linalg.norm(proj - uv, axis=1)[vis >= 0.5])
+    uv, vis = joint_uv(k)
+    proj, _ = fit_view(cam, frame, cam.height).project(np.asarray(joints, np.float64)[idx])
+    return [float(d) for d in np.linalg.norm(proj - uv, axis=1)[vis >= 0.5]]
+
+
+def _median(values: list[list[float]]) -> float | None:
+    d = [x for v in values for x in v]
     return round(float(np.median(d)), 2) if d else None
 
 
 def metrics(ctx: Context) -> dict[str, float] | None:
+    """The body's scores over every frame. Each frame's own numbers (silhouette IoU against the
+    masks and the truth, joint errors, landmark distances) are remembered under the digests of
+    what they read (`Context.per_frame`), so a report after a pose edit reads only the frames
+    the edit refitted."""
     from tasks.body.export import shape_errors
     from tasks.metrics import joint_angle_errors_deg, mask_iou, mpjpe, pa_mpjpe
     from tasks.body.joints import MAJOR_JOINTS
-    from tasks.synth.frame import BodyFrame
+    from tasks.synth.frame import BodyFrame, RestBody
 
     o = ctx.outputs[STAGE]
     seg = ctx.outputs["segment"]
-    frames, fits = _fit_stats(ctx)
-    sil = {f: ctx.read(o["silhouettes"][f], np.ndarray) for f in frames}
-    iou_seg = [mask_iou(sil[f], ctx.read(seg["masks"][f], np.ndarray)) for f in frames]
-    secs = [fits[f].seconds for f in frames if fits[f].evaluations]
+    synth = ctx.outputs.get("synth")
+    kp = o["keypoints"]
+    frames = sorted(o["fits"])
+    cam: Camera = ctx.read(ctx.outputs["ingest"]["camera"], Camera)
+
+    def refs(f: int) -> list[Out]:
+        r = [o["fits"][f], o["silhouettes"][f], seg["masks"][f], ctx.outputs["ingest"]["camera"]]
+        if f in kp:
+            r += [kp[f], o["bodies"][f]]
+        if synth is not None:
+            r += [synth["masks"][f], synth["bodies"][f], o["bodies"][f]]
+        return r
+
+    def frame(f: int) -> dict[str, Any]:
+        fit: PoseFit = ctx.read(o["fits"][f], PoseFit)
+        sil = ctx.read(o["silhouettes"][f], np.ndarray)
+        v: dict[str, Any] = {"iou_seg": float(mask_iou(sil, ctx.read(seg["masks"][f], np.ndarray))), "seconds": fit.seconds,
+                             "evaluations": fit.evaluations}
+        body = ctx.read(o["bodies"][f], FittedBody) if (f in kp or synth is not None) else None
+        gt = ctx.read(synth["bodies"][f], BodyFrame) if synth is not None else None
+        if f in kp:
+            k = ctx.read(kp[f], Keypoints)
+            v["found"] = bool(k.found)
+            v["fit_px"] = _keypoint_dists(cam, f, k, body.joints)
+            if gt is not None:
+                v["detector_px"] = _keypoint_dists(cam, f, k, gt.joints)
+        if gt is not None:
+            v["iou_gt"] = float(mask_iou(sil, ctx.read(synth["masks"][f], np.ndarray)))
+            v["mpjpe"] = float(mpjpe(body.joints, gt.joints))
+            v["pa_mpjpe"] = float(pa_mpjpe(body.joints, gt.joints))
+            v["angles"] = [float(a) for a in joint_angle_errors_deg(body.rotvecs, gt.rotvecs)]
+        return v
+
+    per = ctx.per_frame("body-metrics", frames, refs, frame)
+    iou_seg = [per[f]["iou_seg"] for f in frames]
+    ran = [per[f] for f in frames if per[f]["evaluations"]]
     shape: ShapeFit = ctx.read(o["shape"], ShapeFit)
     out: dict[str, Any] = {
         "frames": len(frames),
@@ -340,8 +378,8 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "iou_seg_min": round(float(np.min(iou_seg)), 5),
         "diverged_frames": sum(1 for v in iou_seg if v < DIVERGED_IOU),  # which: `reclothe status`, out/SEQ/body/fits.json
         "diverged_iou": DIVERGED_IOU,
-        "pose_s_per_frame": round(float(np.mean(secs)), 3) if secs else 0.0,
-        "pose_evals_per_frame": round(float(np.mean([fits[f].evaluations for f in frames if fits[f].evaluations] or [0])), 1),
+        "pose_s_per_frame": round(float(np.mean([v["seconds"] for v in ran])), 3) if ran else 0.0,
+        "pose_evals_per_frame": round(float(np.mean([v["evaluations"] for v in ran] or [0])), 1),
         "shape_s": shape.seconds,
         "initial_pose_edits": len(o["anchors"]),
         "initial_pose_from_truth": ctx.seq.spec.body.truth_init,
@@ -349,39 +387,29 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "pose_edits": len(o["guides"]),
         **{f"shape.{k}": v for k, v in shape.shape.macro.items()},
         "shape.micro_changes": len([v for v in shape.shape.micro.values() if v]),
-        "keypoints": bool(o["keypoints"]),
+        "keypoints": bool(kp),
     }
-    synth = ctx.outputs.get("synth")
-    cam: Camera = ctx.read(ctx.outputs["ingest"]["camera"], Camera)
-    kps = {f: ctx.read(o["keypoints"][f], Keypoints) for f in frames if f in o["keypoints"]}
-    if kps:
-        out["keypoints.frames_found"] = sum(k.found for k in kps.values())
+    with_kp = [f for f in frames if f in kp]
+    if with_kp:
+        out["keypoints.frames_found"] = sum(per[f]["found"] for f in with_kp)
         # median landmark distances [px]: the fitted joints' (how closely the fit follows them) and,
         # on synthetic sequences, the true joints' (how good the detector is); absent when none was found
-        fitted = {f: ctx.read(o["bodies"][f], FittedBody).joints for f in kps}
-        px = {"fit_px_median": _keypoint_px(cam, kps, fitted)}
+        px = {"fit_px_median": _median([per[f]["fit_px"] for f in with_kp])}
         if synth is not None:
-            px["detector_px_median"] = _keypoint_px(cam, kps, {f: ctx.read(synth["bodies"][f], BodyFrame).joints for f in kps})
+            px["detector_px_median"] = _median([per[f]["detector_px"] for f in with_kp])
         out |= {f"keypoints.{k}": v for k, v in px.items() if v is not None}
     if synth is None:
         return out
-    truth = {f: ctx.read(synth["masks"][f], np.ndarray) for f in frames}
-    iou_gt = [mask_iou(sil[f], truth[f]) for f in frames]
-    gt = {f: ctx.read(synth["bodies"][f], BodyFrame) for f in frames}
-    bodies = {f: ctx.read(o["bodies"][f], FittedBody) for f in frames}
-    mp = [mpjpe(bodies[f].joints, gt[f].joints) for f in frames]
-    pa = [pa_mpjpe(bodies[f].joints, gt[f].joints) for f in frames]
-    ang = np.stack([joint_angle_errors_deg(bodies[f].rotvecs, gt[f].rotvecs) for f in frames])  # N x J
+    mp = [per[f]["mpjpe"] for f in frames]
+    ang = np.asarray([per[f]["angles"] for f in frames], np.float64)  # N x J
     rig: Rig = ctx.read(o["rig"], Rig)
-    from tasks.synth.frame import RestBody
-
     rest: RestBody = ctx.read(synth["rest"], RestBody)
     shp = shape_errors(rig, rest.vertices, rest.joints)
     out |= {
-        "iou_gt_mean": round(float(np.mean(iou_gt)), 5),
-        "iou_gt_min": round(float(np.min(iou_gt)), 5),
+        "iou_gt_mean": round(float(np.mean([per[f]["iou_gt"] for f in frames])), 5),
+        "iou_gt_min": round(float(np.min([per[f]["iou_gt"] for f in frames])), 5),
         "mpjpe_mm": round(float(np.mean(mp)), 2),
-        "pa_mpjpe_mm": round(float(np.mean(pa)), 2),
+        "pa_mpjpe_mm": round(float(np.mean([per[f]["pa_mpjpe"] for f in frames])), 2),
         "mpjpe_mm_max": round(float(np.max(mp)), 2),
         "joint_angle_deg_mean": round(float(ang[:, 1:].mean()), 3),
         **{f"joint_angle_deg.{n}": round(float(ang[:, j].mean()), 3) for j, n in enumerate(MAJOR_JOINTS)},

@@ -225,8 +225,33 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
 
     frames = o["frames"]
     alb: Albedo = ctx.read(o["albedo"], Albedo)
-    lights = {f: ctx.read(o["lights"][f], Lights) for f in frames}
-    raw = {f: ctx.read(o["raw"][f], Lights) for f in frames}
+    synth = ctx.outputs.get("synth")
+    plan: dict[str, Any] = {}
+
+    def refs(f: int) -> list[Out]:
+        return [o["lights"][f], o["raw"][f]] + ([synth["bodies"][f], synth["plan"]] if synth is not None else [])
+
+    def frame(f: int) -> dict[str, Any]:
+        # one frame's numbers, remembered under the digests of what they read (`Context.per_frame`)
+        lights, raw = ctx.read(o["lights"][f], Lights), ctx.read(o["raw"][f], Lights)
+        v: dict[str, Any] = {"active": float(lights.active), "raw_active": float(raw.active), "valid": bool(raw.valid),
+                             "residual": float(raw.residual)}
+        if synth is not None:
+            from tasks.light.sample import PosedSurface
+
+            if not plan:
+                plan.update(ctx.read(synth["plan"]))
+            centre = ctx.read(synth["bodies"][f], PosedSurface).vertices.mean(0)
+            v["true_dir"] = [float(x) for x in true_dominant(plan["light_pos"][f], plan["light_rgb"][f], centre)]
+            v["matched"] = float(matched_lights_error_deg(lights, plan["light_pos"][f], plan["light_rgb"][f]))
+            v["est_dir"] = [float(x) for x in dominant_direction(lights)]
+            d2 = ((plan["light_pos"][f] - centre[None]) ** 2).sum(1)
+            true_col = (plan["light_rgb"][f] / d2[:, None]).sum(0)
+            est_col = lights.intensity.sum(0).astype(np.float64)
+            v["chroma"] = float(np.abs(est_col / est_col.sum() - true_col / true_col.sum()).sum()) if est_col.sum() > 0 else None
+        return v
+
+    per = ctx.per_frame(f"light-metrics/{o['geometry']}", frames, refs, frame)
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
     # a frame's work: its samples, its light system, its final light solve (a cached one where a round solved
     # the frame), and its share of the rounds' solves
@@ -242,16 +267,15 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "albedo_seen_frac": round(float(alb.seen.mean()), 5),
         "albedo_labels_used": int(len(np.unique(alb.label))),
         "samples_per_frame": round(alb.samples / max(1, len(frames)), 1),
-        "lights_active_mean": round(float(np.mean([lights[f].active for f in frames])), 3),
-        "raw_lights_active_mean": round(float(np.mean([raw[f].active for f in frames])), 3),
-        "frames_without_samples": sum(1 for f in frames if not raw[f].valid),
-        "residual_mean": round(float(np.mean([raw[f].residual for f in frames if raw[f].valid] or [0.0])), 6),
+        "lights_active_mean": round(float(np.mean([per[f]["active"] for f in frames])), 3),
+        "raw_lights_active_mean": round(float(np.mean([per[f]["raw_active"] for f in frames])), 3),
+        "frames_without_samples": sum(1 for f in frames if not per[f]["valid"]),
+        "residual_mean": round(float(np.mean([per[f]["residual"] for f in frames if per[f]["valid"]] or [0.0])), 6),
         "relit_psnr_db": round(float(np.mean(relit)), 3) if relit else 0.0,
         "relit_frames": len(relit),
         "s_per_frame": round(float(np.mean(per_frame)), 4) if len(per_frame) else 0.0,
         "albedo_s": round(sum(ctx.wall_s(o["rounds"])), 3),
     }
-    synth = ctx.outputs.get("synth")
     if synth is None:
         return out
     truth_rgb = ctx.read(synth["clothing"])["albedo"]
@@ -262,22 +286,10 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     # coloured lights leave one scale per channel open (an albedo k_c rho under lights x / k_c renders the same
     # frames): the errors once that white balance is set right are what the frames could tell
     errs_wb = hsv_errors(linear_to_srgb(np.clip(white_balanced(est, truth_rgb), 0, 1)), linear_to_srgb(truth_rgb))
-    plan = ctx.read(synth["plan"])
-    from tasks.light.sample import PosedSurface
-
-    est_dir, true_dir, chroma, matched = [], [], [], []
-    for f in frames:
-        centre = ctx.read(synth["bodies"][f], PosedSurface).vertices.mean(0)
-        t = true_dominant(plan["light_pos"][f], plan["light_rgb"][f], centre)
-        matched.append(matched_lights_error_deg(lights[f], plan["light_pos"][f], plan["light_rgb"][f]))
-        e = dominant_direction(lights[f])
-        est_dir.append(e)
-        true_dir.append(t)
-        d2 = ((plan["light_pos"][f] - centre[None]) ** 2).sum(1)
-        true_col = (plan["light_rgb"][f] / d2[:, None]).sum(0)
-        est_col = lights[f].intensity.sum(0).astype(np.float64)
-        if est_col.sum() > 0:
-            chroma.append(float(np.abs(est_col / est_col.sum() - true_col / true_col.sum()).sum()))
+    est_dir = [per[f]["est_dir"] for f in frames]
+    true_dir = [per[f]["true_dir"] for f in frames]
+    matched = [per[f]["matched"] for f in frames]
+    chroma = [per[f]["chroma"] for f in frames if per[f]["chroma"] is not None]
     est_dir, true_dir = np.array(est_dir), np.array(true_dir)
     lit = np.linalg.norm(est_dir, axis=1) > 0
     ang = light_direction_error_deg(est_dir[lit], true_dir[lit]) if lit.any() else np.array([180.0])
