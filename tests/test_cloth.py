@@ -542,6 +542,9 @@ def test_cloth_stage_on_the_true_body_exports_checks_and_recomputes_only_what_ch
         ctx2, _ = augment(seq2, st, r, out_dir=None)
     ran = set(ctx2.result.ran)
     assert any("/layer/" in n for n in ran) and "cloth/texture" in ran
+    # the composite re-anchors its keyframes on the new layers; its tracks follow the video alone
+    assert any(n.startswith("composite/anchor/") for n in ran)
+    assert not any(n.startswith(("composite/seed/", "composite/track/", "composite/flow/")) for n in ran)
     assert not any(n.startswith(("synth/", "segment/", "cloth/sim/", "cloth/drape", "cloth/rest", "cloth/blend", "cloth/garment"))
                    for n in ran)
 

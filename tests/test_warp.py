@@ -109,8 +109,7 @@ def test_tracks_follow_the_video_and_die_where_it_cannot_be_followed():
     a, b, mask = _shifted_pair((3, -2))
     fp = pair_flow(a, b, mask, mask, FlowParams(frame=1, previous=0, pad=8))
     pts = np.array([[60.5, 50.5], [100.5, 70.5], [128.5, 50.5]], np.float32)  # the last one steps off the actor
-    tr = Tracks(key=0, frame=0, origin=pts, position=pts.copy(), alive=np.ones(3, bool), prim=np.zeros(3, np.int32),
-                bary=np.zeros((3, 3), np.float32))
+    tr = Tracks(key=0, frame=0, origin=pts, position=pts.copy(), alive=np.ones(3, bool))
     out = advance_tracks(tr, fp, mask, TrackParams(frame=1, direction="forward", mask_margin=0))
     assert out.frame == 1 and out.alive.tolist() == [True, True, False]
     assert np.allclose(out.position[:2], pts[:2] + (3, -2), atol=0.3)
@@ -193,18 +192,24 @@ def test_motion_correction_moves_the_garment_with_the_actor():
     import dataclasses
 
     from tasks.warp.field import WarpParams, warp_field
-    from tasks.warp.track import SeedParams, seed_tracks
+    from tasks.warp.track import AnchorParams, SeedParams, anchor_tracks, seed_tracks
 
     g, rig, cam, st, lay = _patch_scene()
     H, W = lay.height, lay.width
     alpha = lay.full("linear")[..., 3].astype(np.float32)
     mask = np.isfinite(lay.full("body_depth", np.inf)) | (alpha > 0)
-    seeds = seed_tracks(lay, st, g, mask, cam, SeedParams(frame=1, spacing=2))
-    assert len(seeds.origin) > 50 and (seeds.prim >= 0).all()
+    seeds = seed_tracks(mask, SeedParams(frame=1, spacing=2))
+    # every seed on the actor, on the frame-aligned grid
+    assert len(seeds.origin) == mask[::2, ::2].sum() and (np.mod(seeds.origin - 0.5, 2) == 0).all()
+    anchors = anchor_tracks(seeds, lay, st, g, cam, AnchorParams(frame=1))
+    on = anchors.prim >= 0
+    ix, iy = np.floor(seeds.origin[:, 0]).astype(int), np.floor(seeds.origin[:, 1]).astype(int)
+    assert on.sum() > 50 and (alpha[iy[on], ix[on]] >= 0.5).all()  # anchored only where the garment shows
+    assert np.allclose(anchors.bary[on].sum(1), 1, atol=1e-5) and (anchors.bary[~on] == 0).all()
     moved = dataclasses.replace(seeds, position=seeds.position + np.float32([4.0, 0.0]))
     frame = np.full((H, W, 3), 128, np.uint8)
-    wf = warp_field(lay, st, g, cam, frame, mask, mask, WarpParams(frame=1, silhouette=False), before=moved)
-    assert wf.tracks == len(seeds.origin) and wf.keys == (0 + 1,)
+    wf = warp_field(lay, st, g, cam, frame, mask, mask, WarpParams(frame=1, silhouette=False), before=moved, before_anchors=anchors)
+    assert 0.9 * on.sum() <= wf.tracks <= on.sum() and wf.keys == (0 + 1,)
     x0, y0, x1, y1 = wf.box
     from tasks.warp.field import _crop, apply_warp
 
@@ -214,11 +219,17 @@ def test_motion_correction_moves_the_garment_with_the_actor():
     shift = (b * xs).sum() / b.sum() - (a * xs).sum() / a.sum()
     assert abs(shift - 4.0) < 0.3 and abs(b.sum() - a.sum()) < 0.05 * a.sum()
     # no displacement at the keyframe itself: the field is zero
-    still = warp_field(lay, st, g, cam, frame, mask, mask, WarpParams(frame=1, silhouette=False), before=seeds)
+    still = warp_field(lay, st, g, cam, frame, mask, mask, WarpParams(frame=1, silhouette=False), before=seeds, before_anchors=anchors)
     assert np.abs(still.field).max() < 1e-3
     with pytest.raises(InputError, match="got 'before' tracks at frame 1"):
         warp_field(dataclasses.replace(lay, frame=2), dataclasses.replace(st, frame=2), g, cam, frame, mask, mask,
-                   WarpParams(frame=2), before=seeds)
+                   WarpParams(frame=2), before=seeds, before_anchors=anchors)
+    with pytest.raises(InputError, match="need their keyframe's anchors, got none"):
+        warp_field(lay, st, g, cam, frame, mask, mask, WarpParams(frame=1), before=seeds)
+    with pytest.raises(InputError, match="the tracks of keyframe 1 at frame 2"):
+        anchor_tracks(dataclasses.replace(seeds, frame=2), lay, st, g, cam, AnchorParams(frame=1))
+    with pytest.raises(InputError, match="must be \\(H, W\\) bool"):
+        seed_tracks(mask.astype(np.uint8), SeedParams(frame=1))
 
 
 def test_silhouette_warp_in_the_field_and_the_composite():

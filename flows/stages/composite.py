@@ -2,13 +2,16 @@
 and composited into the video.
 
 Per frame: DIS flow with the previous frame (parallel) -> fit keyframes (the user's, or one per
-window where the body's silhouette fits best) -> tracks seeded at each keyframe and moved
-along the flow, forward to the next keyframe and backward to the previous (short chains,
-parallel) -> one warp per frame (motion correction from the two keyframes' tracks, silhouette
-warp) -> the silhouette warp averaged over the neighbouring frames and composed with the
-motion correction -> the composite. An edit touches: a fit keyframe, the chains on both sides
-of it; a contour segment, the warps of its frames; a pose edit, everything from the frames
-it changes on (the simulation runs on from there).
+window where the body's silhouette fits best) -> tracks seeded over the actor at each
+keyframe and moved along the flow, forward to the next keyframe and backward to the previous
+(short chains, parallel; they depend on the video alone), and each keyframe's anchors, the
+garment points its seeds see there -> one warp per frame (motion correction from the two
+keyframes' tracks, silhouette warp) -> the silhouette warp averaged over the neighbouring
+frames and composed with the motion correction -> the composite. An edit touches: a fit
+keyframe, the chains on both sides of it; a contour segment, the warps of its frames; a pose
+edit, the garment from the frames it changes on (the simulation runs on from there), the
+anchors of the keyframes there and the warps that use them, but no track unless it moves an
+automatic keyframe.
 
 Outputs in out/SEQ/: augmented.mp4, side_by_side.mp4, layers/ (garment RGBA and actor mask
 PNGs per frame), composite/ (contact sheet, alignment sheet), report.json and report.md
@@ -39,7 +42,7 @@ from tasks.warp.field import SmoothParams, WarpField, WarpParams, smooth_warp, w
 from tasks.warp.flow import FlowParams, pair_flow
 from tasks.warp.keys import AgreementParams, KeyframeChoice, KeyframeParams, choose_keyframes, silhouette_agreement
 from tasks.warp.silhouette import interpolate_segments
-from tasks.warp.track import SeedParams, TrackParams, advance_tracks, seed_tracks
+from tasks.warp.track import AnchorParams, SeedParams, TrackParams, advance_tracks, anchor_tracks, seed_tracks
 
 STAGE = "composite"
 SHEET_FRAMES = 12
@@ -99,15 +102,24 @@ def build(ctx: Context) -> bool:
     if choice is None:  # plan mode: the keyframes are not known yet
         return False
     keys = list(choice.frames)
-    # tracks: seeded at each keyframe, forward to the next keyframe and backward to the previous
+    # tracks: seeded over the actor at each keyframe, forward to the next keyframe and backward
+    # to the previous; they follow the video alone, so a re-simulated garment changes only the
+    # keyframe's anchors (the garment points its seeds see), not the tracks
     pos = {f: i for i, f in enumerate(frames)}
     fw: dict[int, Out] = {}
     bw: dict[int, Out] = {}
+    anchors: dict[int, Out] = {}
+    key_of: dict[tuple[str, int], int] = {}  # ("fw" | "bw", frame) -> the keyframe its tracks start from
     for i, k in enumerate(keys):
-        seed = ctx.add(Node(f"{STAGE}/seed/{k:06d}", seed_tracks, STAGE,
-                            inputs={"layer": cl["layers"][k], "state": cl["states"][k], "garment": cl["garment"], "mask": masks[k], "camera": camera},
+        seed = ctx.add(Node(f"{STAGE}/seed/{k:06d}", seed_tracks, STAGE, inputs={"mask": masks[k]},
                             params=SeedParams(frame=k), frame=k))
+        an = ctx.add(Node(f"{STAGE}/anchor/{k:06d}", anchor_tracks, STAGE,
+                          inputs={"tracks": Out(seed.id), "layer": cl["layers"][k], "state": cl["states"][k],
+                                  "garment": cl["garment"], "camera": camera},
+                          params=AnchorParams(frame=k), frame=k))
+        anchors[k] = Out(an.id)
         fw[k] = bw[k] = Out(seed.id)
+        key_of["fw", k] = key_of["bw", k] = k
         hi = pos[keys[i + 1]] if i + 1 < len(keys) else len(frames)
         lo = pos[keys[i - 1]] if i else -1
         prev = Out(seed.id)
@@ -117,6 +129,7 @@ def build(ctx: Context) -> bool:
                              params=TrackParams(frame=f, direction="forward"), frame=f))
             prev = Out(n.id)
             fw[f] = prev
+            key_of["fw", f] = k
         prev = Out(seed.id)
         for f in reversed(frames[lo + 1:pos[k]]):
             nxt = frames[pos[f] + 1]
@@ -125,6 +138,7 @@ def build(ctx: Context) -> bool:
                              params=TrackParams(frame=f, direction="backward"), frame=f))
             prev = Out(n.id)
             bw[f] = prev
+            key_of["bw", f] = k
     raw: dict[int, Out] = {}
     warps: dict[int, Out] = {}
     comps: dict[int, Out] = {}
@@ -133,9 +147,9 @@ def build(ctx: Context) -> bool:
         inputs = {"layer": cl["layers"][f], "state": cl["states"][f], "garment": cl["garment"], "camera": camera,
                   "frame": ing["frames"][f], "mask": masks[f], "body_mask": bmask[f]}
         if f in fw:
-            inputs["before"] = fw[f]
+            inputs["before"], inputs["before_anchors"] = fw[f], anchors[key_of["fw", f]]
         if f in bw and f not in keys:
-            inputs["after"] = bw[f]
+            inputs["after"], inputs["after_anchors"] = bw[f], anchors[key_of["bw", f]]
         w = ctx.add(Node(f"{STAGE}/warp/{f:06d}", warp_field, STAGE, inputs=inputs,
                          params=WarpParams(frame=f, segments=tuple(interpolate_segments(pairs, f))), frame=f))
         raw[f] = Out(w.id)
@@ -149,7 +163,7 @@ def build(ctx: Context) -> bool:
                          params=CompositeParams(frame=f), frame=f))
         comps[f] = Out(c.id)
     out: dict[str, Any] = {"frames": frames, "keyframes": keys, "automatic": not user, "keyframe_node": Out(kn.id),
-                           "flows": flows, "raw": raw, "warps": warps, "composites": comps}
+                           "anchors": anchors, "flows": flows, "raw": raw, "warps": warps, "composites": comps}
     if ctx.evaluates(STAGE):
         add_eval(ctx, cl, out)
     ctx.outputs[STAGE] = out

@@ -36,7 +36,7 @@ from tasks.cloth.render import GarmentLayer
 from tasks.cloth.sim import ClothState
 from tasks.warp.dtfilter import fill_holes
 from tasks.warp.silhouette import Segment, SilhouetteParams, auto_matches, rbf_field, segment_matches
-from tasks.warp.track import Tracks, body_trajectory
+from tasks.warp.track import Anchors, Tracks, body_trajectory
 
 __all__ = ["SmoothParams", "WarpField", "WarpParams", "apply_warp", "compose", "covered", "smooth_warp", "misalignment", "warp_field", "warp_box"]
 
@@ -145,7 +145,7 @@ def misalignment(garment: np.ndarray, occupied: np.ndarray, actor: np.ndarray) -
 
 
 def _motion_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera: Camera, guide: np.ndarray,
-                  tracks: list[tuple[Tracks, float]], box: tuple[int, int, int, int], params: WarpParams) -> tuple[np.ndarray, int]:
+                  tracks: list[tuple[Tracks, Anchors, float]], box: tuple[int, int, int, int], params: WarpParams) -> tuple[np.ndarray, int]:
     import cv2
 
     x0, y0, x1, y1 = box
@@ -154,12 +154,12 @@ def _motion_field(layer: GarmentLayer, state: ClothState, garment: Garment, came
     acc = np.zeros((gh, gw, 2))
     wsum = np.zeros((gh, gw))
     used = 0
-    for tr, weight in tracks:
+    for tr, anchors, weight in tracks:
         if weight <= 0 or not len(tr.position):
             continue
-        tb, vis = body_trajectory(tr, state, garment, camera, layer, depth_tol=params.depth_tol)
+        tb, vis = body_trajectory(anchors, state, garment, camera, layer, depth_tol=params.depth_tol)
         ti = tr.position
-        d = ti - tb
+        d = np.where(vis[:, None], ti - tb, 0.0)
         ok = tr.alive & vis & (np.linalg.norm(d, axis=1) <= params.max_correction)
         gx = np.floor((ti[:, 0] - x0) / c).astype(int)
         gy = np.floor((ti[:, 1] - y0) / c).astype(int)
@@ -193,13 +193,15 @@ def _motion_field(layer: GarmentLayer, state: ClothState, garment: Garment, came
 @task(version=1, libraries=("opencv-python-headless", "scipy"))
 def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera: Camera, frame: np.ndarray,
                mask: np.ndarray, body_mask: np.ndarray, params: WarpParams,
-               before: Tracks | None = None, after: Tracks | None = None) -> WarpField:
+               before: Tracks | None = None, after: Tracks | None = None,
+               before_anchors: Anchors | None = None, after_anchors: Anchors | None = None) -> WarpField:
     """The warp of frame `params.frame`'s garment layer onto the actor.
 
     layer, state: the frame's garment layer and simulated garment; frame (H, W, 3) uint8: the
     source frame (the guide of the hole filling); mask (H, W) bool: the actor's silhouette;
     body_mask (H, W) bool: the body model's silhouette; before / after: the tracks of the fit
-    keyframes before and after this frame, moved to it (None at the sequence's ends)."""
+    keyframes before and after this frame, moved to it (None at the sequence's ends), each
+    with its keyframe's garment points (before_anchors / after_anchors)."""
     t = params.frame
     H, W = layer.height, layer.width
     for name, a in (("frame", frame[..., 0] if frame.ndim == 3 else frame), ("mask", mask), ("body_mask", body_mask)):
@@ -207,9 +209,13 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
             raise InputError(f"warp_field: frame {t}'s {name} is {a.shape}, its garment layer {(H, W)}")
     if layer.frame != t or state.frame not in (t, -1):  # -1: the drape, the state of the first frame
         raise InputError(f"warp_field: frame {t} got the layer of frame {layer.frame} and the state of frame {state.frame}")
-    for name, tr in (("before", before), ("after", after)):
+    for name, tr, an in (("before", before, before_anchors), ("after", after, after_anchors)):
         if tr is not None and tr.frame != t:
             raise InputError(f"warp_field: frame {t} got {name!r} tracks at frame {tr.frame}")
+        if tr is not None and (an is None or an.key != tr.key or len(an.prim) != len(tr.origin)):
+            got = "none" if an is None else f"keyframe {an.key}'s {len(an.prim)}"
+            raise InputError(f"warp_field: frame {t}'s {name!r} tracks (keyframe {tr.key}, {len(tr.origin)} seeds) need their "
+                             f"keyframe's anchors, got {got}")
     box = warp_box(layer, params.margin)
     x0, y0, x1, y1 = box
     alpha = _crop(layer, "linear", box)[..., 3].astype(np.float32)
@@ -218,13 +224,13 @@ def warp_field(layer: GarmentLayer, state: ClothState, garment: Garment, camera:
     body = np.ascontiguousarray(body_mask[y0:y1, x0:x1])
     guide = np.ascontiguousarray(frame[y0:y1, x0:x1])
     # motion correction, weighted by the keyframes' proximity
-    pairs: list[tuple[Tracks, float]] = []
+    pairs: list[tuple[Tracks, Anchors, float]] = []
     if before is not None and after is not None and after.key != before.key:
         wb = (after.key - t) / (after.key - before.key)
-        pairs = [(before, wb), (after, 1.0 - wb)]
+        pairs = [(before, before_anchors, wb), (after, after_anchors, 1.0 - wb)]
     else:
-        pairs = [(tr, 1.0) for tr in (before, after) if tr is not None]
-    keys = tuple(sorted({tr.key for tr, w in pairs if w > 0}))
+        pairs = [(tr, an, 1.0) for tr, an in ((before, before_anchors), (after, after_anchors)) if tr is not None]
+    keys = tuple(sorted({tr.key for tr, _a, w in pairs if w > 0}))
     if params.motion and pairs:
         mot, used = _motion_field(layer, state, garment, camera, guide, pairs, box, params)
     else:
