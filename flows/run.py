@@ -146,7 +146,14 @@ class DaskExecutor:
             # are small and many, and a worker should not sit idle for a round trip.
             n = workers or max(1, min(os.cpu_count() or 1, 8))
             threads = max(1, (os.cpu_count() or 1) // n)
-            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
+            # dask starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off
+            # glibc's adaptive mmap threshold: every large temporary array is then mapped and
+            # unmapped afresh, and a garment layer took 0.73 s instead of 0.49 s (a warp or a
+            # composite alike). Workers here keep the allocator's defaults.
+            pre = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+                   if k != "MALLOC_TRIM_THRESHOLD_"}
+            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf"),
+                                  "distributed.nanny.pre-spawn-environ": pre}):
                 self._cluster = LocalCluster(
                     n_workers=n,
                     threads_per_worker=1,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -173,6 +174,10 @@ def test_codec_round_trips_task_values():
         encode({"x": object()})
 
 
+def _allocator_env() -> tuple[str | None, str | None]:
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+
+
 def test_local_processes_match_sync(tmp_path):
     """The default embedded scheduler (local worker processes) stores the same bytes as sync."""
     from store import Store
@@ -182,8 +187,12 @@ def test_local_processes_match_sync(tmp_path):
         ra = r.run(fan_graph(3))
     with Runner(b, scheduler="processes", workers=2) as r:
         rb = r.run(fan_graph(3))
+        # the workers keep glibc's adaptive allocator (dask's MALLOC_TRIM_THRESHOLD_ made
+        # numpy-heavy nodes ~1.5x slower) and a share of the cores for their native threads
+        env = r.executor().client.run(_allocator_env)
     assert ra.digests == rb.digests and ra.keys == rb.keys
     assert rb.computed == len(fan_graph(3))
+    assert len(env) == 2 and all(v == (None, str(max(1, (os.cpu_count() or 1) // 2))) for v in env.values()), env
 
 
 def test_a_failure_on_local_workers_stops_the_run_and_names_the_node(tmp_path):
