@@ -15,7 +15,8 @@ automatic keyframe.
 
 Outputs in out/SEQ/: augmented.mp4, side_by_side.mp4, layers/ (garment RGBA and actor mask
 PNGs per frame), composite/ (contact sheet, alignment sheet), report.json and report.md
-(thesis Table 6.1's columns, every stage's metrics).
+(thesis Table 6.1's columns, every stage's metrics); .pieces/ keeps the videos' encoded
+pieces of 30 frames, so that the next run re-encodes only the pieces whose frames changed.
 """
 
 from __future__ import annotations
