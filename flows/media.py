@@ -21,6 +21,34 @@ def write_png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
+def write_pngs(folder: Path, items: list[tuple[str, str, Any]]) -> list[Path]:
+    """Write (name, digest, make) PNGs into `folder`: make() gives (H, W) grey, (H, W, 3) RGB or
+    (H, W, 4) RGBA uint8; a PNG whose digest is the one `folder/index.json` recorded for it is
+    kept as it is (a re-run after an edit writes only the frames it changed)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    index_path = folder / "index.json"
+    try:
+        index = json.loads(index_path.read_text()) if index_path.exists() else {}
+    except ValueError:
+        index = {}
+    written = []
+    for name, digest, make in items:
+        p = folder / name
+        if index.get(name) != digest or not p.exists():
+            img = make()
+            if img.ndim == 3 and img.shape[2] == 4:
+                img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+            elif img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            tmp = p.with_name(p.stem + ".part.png")
+            cv2.imwrite(str(tmp), img)
+            tmp.replace(p)
+            index[name] = digest
+        written.append(p)
+    index_path.write_text(json.dumps(index, indent=0))
+    return written
+
+
 def write_mp4(path: Path, frame_digests: list[str], load: Callable[[str], np.ndarray], fps: float,
               progress: Callable[[int], None] | None = None) -> Path:
     """Encode frames (H, W, 3) uint8 RGB as H.264 yuv420p MP4 (plays in browsers).

@@ -33,7 +33,7 @@ import numpy as np
 from flows.codec import decode
 from store.hashing import hash_struct
 from flows.graph import Node, Out
-from flows.media import write_mp4s, write_png
+from flows.media import write_mp4s, write_png, write_pngs
 from flows.stages import Context
 from schemas.errors import InputError
 from tasks.cloth.render import GarmentLayer
@@ -261,34 +261,6 @@ def flags(ctx: Context) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------
-def _write_pngs(folder: Path, items: list[tuple[str, str, Any]]) -> list[Path]:
-    """Write (name, digest, make) PNGs, skipping those whose digest is unchanged since last time."""
-    import cv2
-
-    folder.mkdir(parents=True, exist_ok=True)
-    index_path = folder / "index.json"
-    try:
-        index = json.loads(index_path.read_text()) if index_path.exists() else {}
-    except ValueError:
-        index = {}
-    written = []
-    for name, digest, make in items:
-        p = folder / name
-        if index.get(name) != digest or not p.exists():
-            img = make()
-            if img.ndim == 3 and img.shape[2] == 4:
-                img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
-            elif img.ndim == 3:
-                img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-            tmp = p.with_name(p.stem + ".part.png")
-            cv2.imwrite(str(tmp), img)
-            tmp.replace(p)
-            index[name] = digest
-        written.append(p)
-    index_path.write_text(json.dumps(index, indent=0))
-    return written
-
-
 def stage_minutes(ctx: Context) -> dict[str, float]:
     """CPU minutes per stage: the seconds every node of the graph took when it was computed."""
     per: dict[str, float] = defaultdict(float)
@@ -430,9 +402,9 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
         return lambda: ctx.read(masks[f], np.ndarray).astype(np.uint8) * 255
 
     layers = out_dir / "layers"
-    _write_pngs(layers / "garment", [(f"{f:06d}.png", digest[f], garment_png(f)) for f in frames])
+    write_pngs(layers / "garment", [(f"{f:06d}.png", digest[f], garment_png(f)) for f in frames])
     mdig = {f: ctx.result.digests[masks[f].node][masks[f].output] for f in frames}
-    _write_pngs(layers / "mask", [(f"{f:06d}.png", mdig[f], mask_png(f)) for f in frames])
+    write_pngs(layers / "mask", [(f"{f:06d}.png", mdig[f], mask_png(f)) for f in frames])
     files += [layers / "garment", layers / "mask"]
     shown = sample_frames(frames, SHEET_FRAMES)
     sheet = contact_sheet([load(digest[f]) for f in shown], ContactSheetParams(labels=tuple(shown)))

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from flows.graph import FileInput, Node, Out, chain_order
@@ -123,11 +123,15 @@ def build(ctx: Context) -> bool:
 
 def export(ctx: Context, out_dir: Path) -> list[Path]:
     """Masks as PNGs (out/SEQ/segment/masks/NNNNNN.png) and a mask overlay of sampled frames."""
+    from flows.media import write_pngs
+
     o = ctx.outputs[STAGE]
     d = out_dir / STAGE / "masks"
-    d.mkdir(parents=True, exist_ok=True)
-    for i, ref in o["masks"].items():
-        cv2.imwrite(str(d / f"{i:06d}.png"), ctx.read(ref, np.ndarray).astype(np.uint8) * 255)
+
+    def png(ref: Out) -> Callable[[], np.ndarray]:
+        return lambda: ctx.read(ref, np.ndarray).astype(np.uint8) * 255
+
+    write_pngs(d, [(f"{i:06d}.png", ctx.result.digests[ref.node][ref.output], png(ref)) for i, ref in o["masks"].items()])
     return [d]
 
 
