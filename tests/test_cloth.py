@@ -167,6 +167,48 @@ def test_simulation_windows_cover_every_frame_once_with_their_preroll_and_overla
         ClothSpec(window=4, overlap=4)
 
 
+
+def test_later_windows_are_draped_on_the_automatic_track_so_an_edit_there_keeps_their_drape(tmp_path):
+    """On the fitted body a window after the first is draped on the body of the automatic
+    track at its unshown lead frame (a per-joint edit refits frames into `unsteered` and
+    `bodies` differing), and its first simulated frame starts from that body; the first
+    window shows its lead frame, so it is draped on the edited body."""
+    from flows.graph import Out
+    from flows.run import Runner
+    from flows.stages import Context
+    from flows.stages.cloth import build_variant
+    from store import Store
+    from tests.test_synth import tiny
+
+    base = tiny(tmp_path)
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"cloth": ClothSpec(window=2, preroll=1, overlap=1)}))
+    frames = [0, 1, 2, 3]
+    bodies = {f: Out(f"body/mesh/{f:06d}") for f in frames}
+    track = {**bodies, 1: Out("body/mesh/unsteered/000001")}  # frame 1 refitted towards an edit
+    st = Store(tmp_path / "st")
+    with Runner(st, scheduler="sync") as r:
+        ctx = Context(seq=seq, store=st, runner=r, mode="plan")
+        from flows.graph import Node
+        from tests import toytasks as toy
+
+        upstream = ["ingest/camera", "body/rig", *(f"{k}/{f:06d}" for f in frames for k in ("ingest/frame", "body/mesh", "light/lights")),
+                    "body/mesh/unsteered/000001"]
+        for nid in upstream:  # stand-ins for the stages before (the test looks at the graph, nothing runs)
+            ctx.add(Node(nid, toy.source, "toy", params=toy.SourceParams()))
+        ctx.outputs = {"ingest": {"indices": frames, "fps": 25.0, "camera": Out("ingest/camera"),
+                                  "frames": {f: Out(f"ingest/frame/{f:06d}") for f in frames}},
+                       "body": {"bodies": bodies, "unsteered": track, "rig": Out("body/rig")},
+                       "light": {"lights": {f: Out(f"light/lights/{f:06d}") for f in frames}}}
+        o = build_variant(ctx, "fitted")
+    nodes = ctx.graph.nodes
+    assert o["windows"] == [(0, 0, 3), (2, 1, 4)]
+    assert nodes["cloth/drape/000001"].inputs["first"] == track[1] != bodies[1]
+    first = nodes["cloth/sim/w000002/000002"].inputs
+    assert first["before"] == track[1] and first["after"] == bodies[2] and first["state"].node == "cloth/drape/000001"
+    assert nodes["cloth/drape"].inputs["first"] == bodies[0]  # the first window shows its lead frame
+    assert nodes["cloth/sim/000001"].inputs["after"] == bodies[1] and nodes["cloth/layer/000001"].inputs["body"] == bodies[1]
+
+
 @pytest.mark.body
 def test_a_crossfade_mixes_two_windows_without_stretching_or_entering_the_body(rig, coarse_shirt):
     from tasks.cloth.sim import ClothState, CrossfadeParams, crossfade, edge_stretch

@@ -5,7 +5,9 @@ shows) and cross-fades into the next window over `cloth.overlap` frames -> per-f
 layers rendered under the recovered lights (parallel) -> a contact sheet of the layer over the
 frames. A simulated frame depends on every frame before it in its window, and on none before
 the window's start: windows run in parallel, and a pose edit re-simulates only the windows
-whose frames it changes."""
+whose frames it changes. Windows after the first are draped on the automatic track's body at
+their (unshown) lead frame, the fit before per-joint edits, and their pre-roll carries the
+garment onto the edited bodies: an edit there re-simulates the window, not its drape."""
 
 from __future__ import annotations
 
@@ -133,10 +135,16 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     states: dict[int, Out] = {}  # what each frame shows
     chains: list[dict[int, Out]] = []  # every window's simulated frames
     plan = plan_windows(len(frames), spec.window, spec.preroll, spec.overlap)
+    # a window after the first is draped on the automatic track's body at its lead frame (the
+    # fit before any per-joint edit), which is not shown: its pre-roll carries the garment onto
+    # the edited bodies, so an edit near a window's start re-simulates the window but not its
+    # drape (28 frames of simulation)
+    track = bodies if which == "truth" else ctx.outputs["body"].get("unsteered", bodies)
     for k, (show, lead, end) in enumerate(plan):
         f0 = frames[lead]
+        base = bodies[f0] if k == 0 or lead == show else track[f0]
         name = f"cloth/{tag}drape" if k == 0 else f"cloth/{tag}drape/{f0:06d}"
-        d = ctx.add(Node(name, pose_in, STAGE, inputs={"rest": Out(rest.id), "garment": g, "rig": rig, "first": bodies[f0]},
+        d = ctx.add(Node(name, pose_in, STAGE, inputs={"rest": Out(rest.id), "garment": g, "rig": rig, "first": base},
                          params=drape_p.model_copy(update={"sim": sim.model_copy(update={"frame": f0})}),
                          resources={"engine": ENGINE}, frame=f0))
         if k == 0:
@@ -145,7 +153,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         prefix = f"cloth/{tag}sim/" if k == 0 else f"cloth/{tag}sim/w{frames[show]:06d}/"
         for prev, f in zip(frames[lead:end - 1], frames[lead + 1:end]):
             n = ctx.add(Node(f"{prefix}{f:06d}", simulate_frame, STAGE,
-                             inputs={"state": chain[prev], "garment": g, "rig": rig, "before": bodies[prev], "after": bodies[f]},
+                             inputs={"state": chain[prev], "garment": g, "rig": rig, "before": base if prev == f0 else bodies[prev],
+                                     "after": bodies[f]},
                              params=sim.model_copy(update={"frame": f}), resources={"engine": ENGINE}, frame=f))
             chain[f] = Out(n.id)
         chains.append(chain)
