@@ -257,12 +257,6 @@ def flags(ctx: Context) -> list[str]:
             f"correct one with `reclothe edit pose {ctx.seq.name} --frame N --joint NAME --rot x,y,z`"]
 
 
-def _fit_stats(ctx: Context) -> tuple[list[int], dict[int, PoseFit]]:
-    o = ctx.outputs[STAGE]
-    frames = sorted(o["fits"])
-    return frames, {f: ctx.read(o["fits"][f], PoseFit) for f in frames}
-
-
 def export(ctx: Context, out_dir: Path) -> list[Path]:
     """out/SEQ/body/: motion.bvh, body.glb (animated), camera.json, shape.json, fits.json,
     keypoints.json (the detector's landmarks, when used) and fit_sheet.png, sampled frames
@@ -274,26 +268,38 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
     d.mkdir(parents=True, exist_ok=True)
     rig: Rig = ctx.read(o["rig"], Rig)
     cam: Camera = ctx.read(ctx.outputs["ingest"]["camera"], Camera)
-    frames, fits = _fit_stats(ctx)
+    frames = sorted(o["fits"])
+
+    def fit_row(f: int) -> dict[str, Any]:
+        p: PoseFit = ctx.read(o["fits"][f], PoseFit)
+        return {"rotvecs": np.asarray(p.rotvecs, np.float32).tolist(), "root": np.asarray(p.root_translation, np.float32).tolist(),
+                "iou_fit": p.iou, "energy": round(p.energy, 2), "seconds": p.seconds, "evaluations": p.evaluations}
+
+    # each frame's fit read once and remembered under its digest: a re-run after an edit reads the refitted frames
+    fits = ctx.per_frame("body-export/fits", frames, lambda f: [o["fits"][f]], fit_row)
     fps = float(ctx.outputs["ingest"].get("fps") or 25.0)
-    rot = np.stack([fits[f].rotvecs for f in frames])
-    trans = np.stack([fits[f].root_translation for f in frames])
+    rot = np.asarray([fits[f]["rotvecs"] for f in frames], np.float32)
+    trans = np.asarray([fits[f]["root"] for f in frames], np.float32)
     (d / "motion.bvh").write_text(motion_bvh(rig, trans, rot, fps))
     (d / "body.glb").write_bytes(animated_gltf(rig, trans, rot, fps))
     (d / "camera.json").write_text(json.dumps(camera_json(cam, frames), indent=1))
     shape: ShapeFit = ctx.read(o["shape"], ShapeFit)
     (d / "shape.json").write_text(json.dumps(shape.shape.model_dump(mode="json"), indent=2))
-    (d / "fits.json").write_text(json.dumps({str(f): {"iou_fit": fits[f].iou, "energy": round(fits[f].energy, 2),
-                                                      "seconds": fits[f].seconds, "evaluations": fits[f].evaluations} for f in frames}, indent=1))
+    (d / "fits.json").write_text(json.dumps({str(f): {k: fits[f][k] for k in ("iou_fit", "energy", "seconds", "evaluations")}
+                                            for f in frames}, indent=1))
     files = [d / "motion.bvh", d / "body.glb", d / "camera.json", d / "shape.json", d / "fits.json"]
     if o["keypoints"]:  # the detector's landmarks, for checking the fit or feeding other tools
-        kps = {f: ctx.read(o["keypoints"][f], Keypoints) for f in frames if f in o["keypoints"]}
         from tasks.body.keypoints import LANDMARKS
 
+        def kp_row(f: int) -> dict[str, Any]:
+            k: Keypoints = ctx.read(o["keypoints"][f], Keypoints)
+            return {"found": bool(k.found), "uv": np.round(k.uv, 2).tolist(), "visibility": np.round(k.visibility, 3).tolist(),
+                    "world": np.round(k.world, 4).tolist()}
+
+        kps = ctx.per_frame("body-export/keypoints", [f for f in frames if f in o["keypoints"]], lambda f: [o["keypoints"][f]], kp_row)
         (d / "keypoints.json").write_text(json.dumps({
             "landmarks": list(LANDMARKS), "units": "uv: source pixels from the top-left corner; world: metres, hip-centred, camera axes",
-            "frames": {str(f): {"found": k.found, "uv": np.round(k.uv, 2).tolist(), "visibility": np.round(k.visibility, 3).tolist(),
-                                "world": np.round(k.world, 4).tolist()} for f, k in kps.items()}}))
+            "frames": {str(f): v for f, v in kps.items()}}))
         files.append(d / "keypoints.json")
     from tasks.ingest.contact import sample_frames
 

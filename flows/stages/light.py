@@ -191,14 +191,19 @@ def export(ctx: Context, out_dir: Path) -> list[Path]:
         views = np.concatenate([views, albedo_views(first.vertices, faces, truth)], 0)
     write_png(d / "albedo.png", views)
     cam = ctx.read(ctx.outputs["ingest"]["camera"])
-    per_frame = {}
-    for f in o["frames"]:
+
+    def lights_row(f: int) -> dict[str, Any]:
         L: Lights = ctx.read(o["lights"][f], Lights)
         on = np.nonzero(L.intensity.max(1) > 0)[0]
-        per_frame[str(f)] = {"valid": L.valid, "ambient": [round(float(a), 5) for a in L.ambient],
-                             "lights": [{"position": [round(float(x), 4) for x in L.positions[j]],
-                                         "intensity": [round(float(x), 4) for x in L.intensity[j]]} for j in on]}
-    (d / "lights.json").write_text(json.dumps(per_frame, indent=1))
+        return {"valid": bool(L.valid), "ambient": [round(float(a), 5) for a in L.ambient],
+                "lights": [{"position": [round(float(x), 4) for x in L.positions[j]],
+                            "intensity": [round(float(x), 4) for x in L.intensity[j]]} for j in on]}
+
+    # remembered per frame under each lights' digest: a re-run after an edit reads the frames it changed
+    rows = ctx.per_frame(f"light-export/{o['geometry']}", o["frames"], lambda f: [o["lights"][f]], lights_row)
+    (d / "lights.json").write_text(json.dumps({str(f): {"valid": rows[f]["valid"], "ambient": rows[f]["ambient"],  # (the memo sorts keys)
+                                                        "lights": [{"position": li["position"], "intensity": li["intensity"]}
+                                                                   for li in rows[f]["lights"]]} for f in o["frames"]}, indent=1))
     tiles, labels = [], []
     for f, ref in sorted(o["relit"].items()):
         r: Relit = ctx.read(ref, Relit)
