@@ -340,6 +340,14 @@ class Runner:
         res.total += len(todo)
         progress.start(len(todo))
         priority = critical_path_priority(graph, order)
+        if until is not None:
+            # what the caller waits for, and what it needs, goes before everything else: the
+            # composite's keyframes are a leaf of the graph built so far, and at their own
+            # priority they waited behind the garment's simulation (20 s of a 143-s edit)
+            top = max(priority.values(), default=0) + 1
+            for nid in graph.upstream([until]):
+                if nid in priority:
+                    priority[nid] += top
         waiting: dict[str, int] = {}
         dependents: dict[str, list[str]] = {}
         for nid in todo:

@@ -113,6 +113,27 @@ def test_a_run_until_a_node_returns_early_and_the_next_run_takes_over_what_is_in
     assert other.digests == Runner(Store(tmp_path / "third"), scheduler="sync").run(chain_graph(6, Edits(), decay=0.75)).digests
 
 
+def test_a_run_until_a_node_submits_it_and_what_it_needs_first(store):
+    """The node a stage waits for outranks the long chains beside it (at its own critical-path
+    priority, a leaf, it would run after them)."""
+    g = chain_graph(6, Edits())
+    g.add(Node("toy/add/5", t.add, "toy", params=t.AddParams(k=1.0), inputs={"x": Out("toy/source/5")}, frame=5))
+    runner = Runner(store, scheduler="sync")
+    ex = runner.executor()
+    seen: dict[str, int] = {}
+    submit = ex.submit
+
+    def recording(node_id, payload, priority, near=None):
+        seen[node_id] = priority
+        submit(node_id, payload, priority, near)
+
+    ex.submit = recording
+    runner.run(g, until="toy/add/5")
+    first = {"toy/source/5", "toy/add/5"}
+    assert first <= set(seen) and min(seen[n] for n in first) > max(p for n, p in seen.items() if n not in first)
+    assert seen["toy/source/0"] > seen["toy/source/4"]  # otherwise the critical path leads
+
+
 def test_chain_order():
     assert chain_order([0, 1, 2, 3, 4, 5], [2, 4]) == [[2, 1, 0], [2, 3], [4, 5]]
     assert chain_order([0, 1, 2], []) == [[0, 1, 2]]
