@@ -82,7 +82,8 @@ def _join(pieces: list[Path], out: Path) -> None:
     import imageio_ffmpeg
 
     listing = out.with_name(out.stem + ".pieces.txt")
-    listing.write_text("".join(f"file '{p.resolve()}'\n" for p in pieces))
+    quoted = (str(p.resolve()).replace("'", "'\\''") for p in pieces)  # the concat list's own quoting
+    listing.write_text("".join(f"file '{q}'\n" for q in quoted))
     try:
         run = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f", "concat", "-safe", "0", "-i",
                               str(listing), "-c", "copy", "-movflags", "+faststart", str(out)], capture_output=True, text=True)

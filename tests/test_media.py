@@ -41,14 +41,16 @@ def test_videos_are_joined_from_pieces_and_an_edit_re_encodes_only_its_pieces(tm
         loads.append(d)
         return frames[d]
 
-    a, b = tmp_path / "a.mp4", tmp_path / "b.mp4"
+    out = tmp_path / "it's out"  # a quote in the path: the pieces' list quotes it
+    out.mkdir()
+    a, b = out / "a.mp4", out / "b.mp4"
     digests = [f"d{i}" for i in range(n)]
     write_mp4s([(a, digests, load), (b, digests[::-1], load)], 25.0)
     got = _decode(a)
     assert len(got) == n and min(_psnr(g, _frame(i)) for i, g in enumerate(got)) > 30
     assert all(_psnr(g, _frame(i)) > _psnr(g, _frame(i + 1)) + 3 for i, g in enumerate(got))  # in order, none lost at a join
     assert len(_decode(b)) == n and _psnr(_decode(b)[0], _frame(n - 1)) > 30
-    assert len(loads) == 2 * n and len(list((tmp_path / ".pieces" / "a").glob("*.ts"))) == 3
+    assert len(loads) == 2 * n and len(list((out / ".pieces" / "a").glob("*.ts"))) == 3
     loads.clear()
     write_mp4s([(a, digests, load), (b, digests[::-1], load)], 25.0)
     assert loads == []  # the same frames: nothing encoded
@@ -59,4 +61,4 @@ def test_videos_are_joined_from_pieces_and_an_edit_re_encodes_only_its_pieces(tm
     assert sorted(set(loads)) == sorted(set(edited[PIECE:2 * PIECE]))
     got = _decode(a)
     assert len(got) == n and _psnr(got[PIECE + 3], _frame(999)) > 30 and _psnr(got[PIECE + 4], _frame(PIECE + 4)) > 30
-    assert _psnr(got[5], _frame(5)) > 30 and len(list((tmp_path / ".pieces" / "a").glob("*.ts"))) == 3  # the stale piece is gone
+    assert _psnr(got[5], _frame(5)) > 30 and len(list((out / ".pieces" / "a").glob("*.ts"))) == 3  # the stale piece is gone
