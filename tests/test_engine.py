@@ -266,7 +266,7 @@ def test_per_frame_values_are_remembered_under_the_digests_they_read(tmp_path):
 
     def square(f: int) -> dict:
         calls.append(f)
-        return {"f": f, "sq": float(f * f)}
+        return {"sq": float(f * f), "f": f}
 
     def run(digests: dict[int, str]) -> dict:
         with Runner(store, scheduler="sync") as r:
@@ -276,5 +276,6 @@ def test_per_frame_values_are_remembered_under_the_digests_they_read(tmp_path):
 
     first = run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64})
     assert first == {0: {"f": 0, "sq": 0.0}, 1: {"f": 1, "sq": 1.0}, 2: {"f": 2, "sq": 4.0}} and calls == [0, 1, 2]
+    assert all(list(v) == ["f", "sq"] for v in first.values())  # keys sorted, as a remembered value comes back
     assert run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2]  # all remembered
     assert run({0: "a" * 64, 1: "d" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2, 1]  # frame 1's input changed

@@ -98,7 +98,8 @@ class Context:
         `compute`'s module (and what it imports) and the digests of the results `refs(f)` names:
         what the report reads per frame (a stage's metrics read a few 1080p masks for each) is
         read again after an edit only for the frames the edit changed. Values must be JSON
-        (numbers, strings, lists, dicts); a changed `compute` module recomputes every frame."""
+        (numbers, strings, lists, dicts; they come back with their keys sorted, computed or
+        remembered alike); a changed `compute` module recomputes every frame."""
         import json
 
         from flows.codehash import code_digest, module_closure
@@ -114,7 +115,7 @@ class Context:
             k = hash_struct("frame-memo", name, int(f), [self.result.digests[r.node][r.output] for r in refs(f)])
             v = had.get(k)
             if v is None:
-                v = json.loads(json.dumps(compute(f)))
+                v = json.loads(json.dumps(compute(f), sort_keys=True))  # as the memo gives it back: keys sorted
             keep[k] = out[f] = v
         if keep != had:
             self.store.write_index(memo_id, {"sequence": self.seq.name, "memo": name, "code": code, "values": keep})
