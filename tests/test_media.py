@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from flows.media import PIECE, write_mp4s
+from tests.test_ingest import read_all
 
 
 def _frame(i: int, h: int = 48, w: int = 64) -> np.ndarray:
@@ -15,17 +15,6 @@ def _frame(i: int, h: int = 48, w: int = 64) -> np.ndarray:
     img[..., 1] = 128 + 90 * np.cos(y / 7.0 - i / 6.0)
     img[..., 2] = 128 + 60 * np.sin((x + y) / 11.0)
     return img.astype(np.uint8)
-
-
-def _decode(path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    return out
 
 
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -46,10 +35,10 @@ def test_videos_are_joined_from_pieces_and_an_edit_re_encodes_only_its_pieces(tm
     a, b = out / "a.mp4", out / "b.mp4"
     digests = [f"d{i}" for i in range(n)]
     write_mp4s([(a, digests, load), (b, digests[::-1], load)], 25.0)
-    got = _decode(a)
+    got = read_all(a)
     assert len(got) == n and min(_psnr(g, _frame(i)) for i, g in enumerate(got)) > 30
     assert all(_psnr(g, _frame(i)) > _psnr(g, _frame(i + 1)) + 3 for i, g in enumerate(got))  # in order, none lost at a join
-    assert len(_decode(b)) == n and _psnr(_decode(b)[0], _frame(n - 1)) > 30
+    assert len(read_all(b)) == n and _psnr(read_all(b)[0], _frame(n - 1)) > 30
     assert len(loads) == 2 * n and len(list((out / ".pieces" / "a").glob("*.ts"))) == 3
     loads.clear()
     write_mp4s([(a, digests, load), (b, digests[::-1], load)], 25.0)
@@ -59,6 +48,6 @@ def test_videos_are_joined_from_pieces_and_an_edit_re_encodes_only_its_pieces(tm
     edited = digests[:PIECE + 3] + ["e"] + digests[PIECE + 4:]
     write_mp4s([(a, edited, load)], 25.0)
     assert sorted(set(loads)) == sorted(set(edited[PIECE:2 * PIECE]))
-    got = _decode(a)
+    got = read_all(a)
     assert len(got) == n and _psnr(got[PIECE + 3], _frame(999)) > 30 and _psnr(got[PIECE + 4], _frame(PIECE + 4)) > 30
     assert _psnr(got[5], _frame(5)) > 30 and len(list((out / ".pieces" / "a").glob("*.ts"))) == 3  # the stale piece is gone
