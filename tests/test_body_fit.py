@@ -321,7 +321,8 @@ def test_balance_wants_the_centre_of_mass_over_the_feet(rig):
     polygon (no cost); the whole body tipped forward over its toes, or one knee raised
     without the hips moving over the other foot, puts it outside (cost, exactly the weight
     times the excess); a support of one point counts as that point."""
-    from tasks.body.fit import EnergyParams, PoseEnergy, Target, balance_excess
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.support import balance_excess
     from tasks.body.rig import Poser
     from tasks.body.space import make_space
 

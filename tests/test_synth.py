@@ -178,7 +178,7 @@ def test_swung_legs_move_the_feet_and_keep_the_soles(body):
 def test_a_balanced_routine_stands_over_its_feet(body):
     """A forward fold as keyed holds its centre of mass well ahead of its feet; balanced, the
     pelvis moves back over them, the feet stay planted and flat, and only the legs change."""
-    from tasks.body.fit import balance_excess
+    from tasks.body.support import balance_excess
 
     keys = [{"t": 0.0, "preset": "mountain", "yaw_deg": 0}, {"t": 1.2, "preset": "forward_fold", "yaw_deg": 0},
             {"t": 2.0, "preset": "forward_fold", "yaw_deg": 0}]

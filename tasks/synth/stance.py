@@ -37,7 +37,7 @@ from schemas.task import task
 from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 from scipy.spatial.transform import Rotation
 
-from tasks.body.fit import hull_halfplanes
+from tasks.body.support import hull_halfplanes
 from tasks.body.joints import J, PARENTS, joint_index
 from tasks.body.model import BodyModel, Pose
 from tasks.body.rig import joint_transforms
