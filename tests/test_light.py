@@ -171,7 +171,7 @@ def test_alternating_least_squares_separates_the_albedo_from_coloured_light(colo
     sc = coloured
     samples = [sc.samples(i) for i in range(len(sc.frames))]
     a0 = estimate_albedo(samples, sc.topology, sc.bodies[0], AlbedoParams())
-    rounds, residuals = _rounds(sc, samples, 8, trace=True)
+    rounds, residuals = _rounds(sc, samples, 8, trace=True, white="albedo")
     a = rounds[-1]
     e0, e = _albedo_errors(a0, sc.albedo), _albedo_errors(a, sc.albedo)
     # the rounds lower the squared error the frames are explained with (over-relaxed steps and the light
@@ -187,6 +187,38 @@ def test_alternating_least_squares_separates_the_albedo_from_coloured_light(colo
     wb = hsv_errors(linear_to_srgb(np.clip(white_balanced(a.rgb, sc.albedo), 0, 1)), linear_to_srgb(sc.albedo))
     wb0 = hsv_errors(linear_to_srgb(np.clip(white_balanced(a0.rgb, sc.albedo), 0, 1)), linear_to_srgb(sc.albedo))
     assert wb["hue_err"] < 0.5 * wb0["hue_err"] and wb["sat_err"] < 0.7 * wb0["sat_err"], (wb0, wb)
+
+
+#: a warm key and a cool fill from either side whose sum is white
+WHITE_SUM = [PointLight(np.array([-2.4, -1.6, 1.6]), np.array([30.0, 16.0, 6.0])),
+             PointLight(np.array([2.4, -1.6, 1.6]), np.array([6.0, 20.0, 30.0]))]
+
+
+def test_the_white_light_gauge_sets_the_colour_balance_the_frames_cannot(coloured):
+    from tasks.light.illum import LightParams, light_system, solve_frame_lights
+
+    balance = {}
+    for name, sc in (("white", Scene(frames=8, lights=WHITE_SUM)), ("coloured", coloured)):
+        samples = [sc.samples(i) for i in range(len(sc.frames))]
+        systems = [light_system(s, b, sc.topology, sc.camera, LightParams(frame=s.frame)) for s, b in zip(samples, sc.bodies)]
+        for white in ("light", "albedo"):
+            albedos = _rounds(sc, samples, 8, trace=True, white=white)[0]
+            a, a0 = albedos[-1], albedos[0]
+            k = np.median(sc.albedo[a.seen] / a.rgb[a.seen], axis=0)
+            balance[name, white] = k / k.mean()  # the truth's per-channel scale against the estimate's
+            # the brightness is the statistical albedo's either way
+            assert np.exp(np.log(np.median(a.rgb[a.seen] / a0.rgb[a.seen], axis=0)).mean()) == pytest.approx(1.0, abs=2e-3)
+            if white == "light":  # the invariant: lights solved with the albedo put white light on the surface
+                shading = [solve_frame_lights(y, s, a, b, sc.topology, LightParams(frame=s.frame))[1]
+                           for y, s, b in zip(systems, samples, sc.bodies)]
+                light = sum(sh[s.valid].sum(axis=0) for sh, s in zip(shading, samples))
+                assert np.allclose(light / light.mean(), 1.0, atol=0.01), light
+    # under lights that sum to white the balance comes out right; the statistical albedo's keeps the key's warmth
+    assert np.abs(balance["white", "light"] - 1).max() < 0.04, balance
+    assert np.abs(balance["white", "albedo"] - 1).max() > 0.25, balance
+    # under lights that do not, what is left is their own colour, less than the statistical albedo's bias
+    for name in ("white", "coloured"):
+        assert np.abs(balance[name, "light"] - 1).max() < 0.6 * np.abs(balance[name, "albedo"] - 1).max(), balance
 
 
 def test_refined_albedo_fills_unseen_vertices_is_deterministic_and_names_bad_input(scene, samples):
@@ -272,7 +304,7 @@ def test_hole_filling_grows_from_the_nearest_neighbour():
     assert (out2[12:] == 2).all()
 
 
-def _rounds(scene, samples, rounds: int, trace: bool = False):
+def _rounds(scene, samples, rounds: int, trace: bool = False, white: str = "light"):
     """The stage's loop: the statistical albedo, then `rounds` times lights -> least-squares albedo
     (with trace: every round's albedo and the mean light residual of each round's solves)."""
     a0 = a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())
@@ -282,7 +314,7 @@ def _rounds(scene, samples, rounds: int, trace: bool = False):
         solved = [solve_frame_lights(y, s, a, b, scene.topology, LightParams(frame=s.frame))
                   for y, s, b in zip(systems, samples, scene.bodies)]
         residuals.append(float(np.mean([L.residual for L, _ in solved])))
-        a = refine_albedo(samples, [sh for _, sh in solved], a, a0, scene.topology, scene.bodies[0], RefineParams())
+        a = refine_albedo(samples, [sh for _, sh in solved], a, a0, scene.topology, scene.bodies[0], RefineParams(white=white))
         albedos.append(a)
     return (albedos, residuals) if trace else a
 

@@ -104,7 +104,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
                               inputs={"samples": [a_samples[f] for f in rounds_at], "shading": shading, "previous": albedos[-1],
                                       "initial": albedos[0], "topology": topo, "reference": unsteered[indices[0]]},
-                              params=RefineParams()))
+                              params=RefineParams(white=spec.white)))
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
     fitted = [raw[f] for raw in rounds_raw for f in rounds_at]

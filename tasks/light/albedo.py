@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -180,9 +181,14 @@ class RefineParams(TaskParams):
         "On 30 of yoga's true-body frames, 8 rounds at 1.7 left a white-balanced saturation error of 3.1 %, 10 plain "
         "rounds 4.1 %; 2.0 stalled at 6.7 %; 1.5 on 100 frames: 3.4 % after 8 rounds"))
     floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
+    white: Literal["light", "albedo"] = Field(default="light", description=(
+        "how the one scale per colour channel that the frames cannot fix is set (a white balance): 'light', the light "
+        "falling on the seen surface, averaged over the frames, is white (grey-world on the illumination, as a camera's "
+        "white balance leaves footage); 'albedo', the statistical albedo's colour balance is kept (it carries the "
+        "colour of the light that falls on a surface most often). Both keep the statistical albedo's brightness"))
 
 
-@task(version=1)
+@task(version=2)
 def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previous: Albedo, initial: Albedo,
                   topology: MeshTopology, reference: PosedSurface, params: RefineParams) -> Albedo:
     """One round of alternating least squares between the albedo and the lights (beyond the
@@ -198,10 +204,13 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
     different sides.
 
     Images fix the albedo only up to one scale per channel: an albedo k_c rho and lights
-    x / k_c render the same frames (a white balance). The refined albedo keeps the colour
-    balance and brightness of `initial` (the statistical estimate: the thesis' own
-    assumption): it is scaled, channel by channel, so that its median ratio to `initial`
-    over the seen vertices is 1. Vertices without a sample take the median albedo of the
+    x / k_c render the same frames (a white balance). With `white` = 'light' the scales are
+    set so that the light on the seen surface, averaged over every valid sample, is white:
+    the shading's channel means, corrected for how the round moved each channel of the albedo,
+    set the channels' ratios; with 'albedo' the refined albedo keeps the colour balance of
+    `initial` (the statistical estimate: the thesis' own assumption), its median ratio to
+    `initial` over the seen vertices 1 in every channel. Either way its brightness is
+    `initial`'s (the geometric mean of those three median ratios is 1). Vertices without a sample take the median albedo of the
     seen vertices of their statistical class (`initial`'s label: its hole filling gave the
     unseen ones theirs); a class seen nowhere takes its nearest seen mesh neighbours'. label
     and centres stay those of `initial`. Quantised to 1/65536 so that unchanged inputs give identical bytes."""
@@ -215,6 +224,7 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
     num = np.zeros((V, 3))
     den = np.zeros((V, 3))
     count = np.zeros(V, np.int64)
+    light = np.zeros(3)  # the shading summed over the valid samples: the light's colour on the surface
     for s, sh in zip(samples, shading):
         if s.rgb.shape != (V, 3) or s.valid.shape != (V,) or np.shape(sh) != (V, 3):
             raise InputError(f"refine_albedo, frame {s.frame}: expected samples rgb ({V}, 3), valid ({V},) and shading ({V}, 3), "
@@ -223,6 +233,7 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
         b, w = s.rgb[k].astype(np.float64), np.asarray(sh)[k].astype(np.float64)
         num[k] += b * w
         den[k] += w * w
+        light += w.sum(axis=0)
         count[k] += 1
     seen = count > 0
     if not seen.any():
@@ -232,9 +243,18 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
     rho = prev.copy()
     rho[seen] = prev[seen] + params.relaxation * (num[seen] / den[seen] - prev[seen])
     rho = np.maximum(rho, params.floor)
-    # the gauge: the initial albedo's colour balance and brightness
+    # the gauge: the initial albedo's brightness, and its colour balance or white light
     ref = np.maximum(initial.rgb[seen].astype(np.float64), params.floor)
-    rho /= np.median(rho[seen] / ref, axis=0)[None]
+    g = np.median(rho[seen] / ref, axis=0)
+    if params.white == "light":
+        # the lights solved with this albedo will be those of `previous` divided by how far the round
+        # moved each channel (m) and by the scale set here (a): their mean on the surface light / (m a)
+        m = np.median(rho[seen] / np.maximum(prev[seen], params.floor), axis=0)
+        colour = np.maximum(light, 1e-12) / m
+        a = colour / np.exp(np.log(colour).mean()) / np.exp(np.log(g).mean())
+        rho *= a[None]
+    else:
+        rho /= g[None]
     rho = _fill_unseen(rho, seen, initial.label, reference, topology)
     rgb = (np.round(np.maximum(rho, params.floor) * 65536.0) / 65536.0).astype(np.float32)
     log.info("albedo refined on %d frames: %d/%d vertices seen", len(samples), int(seen.sum()), V)
