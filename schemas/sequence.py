@@ -148,10 +148,11 @@ class LightSpec(_Model):
     refine_frames: int = Field(default=60, ge=0, description=(
         "frames the refinement rounds solve lights on and refit the albedo from, evenly spread over the sequence "
         "(0: every frame); the statistical albedo and the final lights use every frame"))
-    white: Literal["light", "albedo"] = Field(default="light", description=(
+    white: Literal["light", "albedo"] = Field(default="albedo", description=(
         "the colour balance the frames cannot fix (one scale per channel between albedo and lights): 'light', the "
         "light on the actor averaged over the sequence is white, as a camera's white balance leaves footage; "
-        "'albedo', the statistical albedo's balance is kept (the thesis')"))
+        "'albedo', the statistical albedo's balance is kept (the thesis'). yoga, true body: 'albedo' hue error 1.3 %, "
+        "saturation 7.5 %; 'light' 2.2 %, 4.9 % (its lights sum to a slightly magenta white)"))
 
 
 class SequenceSpec(_Model):

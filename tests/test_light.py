@@ -304,7 +304,7 @@ def test_hole_filling_grows_from_the_nearest_neighbour():
     assert (out2[12:] == 2).all()
 
 
-def _rounds(scene, samples, rounds: int, trace: bool = False, white: str = "light"):
+def _rounds(scene, samples, rounds: int, trace: bool = False, white: str = "albedo"):
     """The stage's loop: the statistical albedo, then `rounds` times lights -> least-squares albedo
     (with trace: every round's albedo and the mean light residual of each round's solves)."""
     a0 = a = estimate_albedo(samples, scene.topology, scene.bodies[0], AlbedoParams())

@@ -75,6 +75,14 @@ class SimParams(TaskParams):
         "in a crease it never does). On the fitted yoga T-shirt 256 instead of 128 lowered the highest 99th percentile of "
         "edge stretch from 13.5 % to 11.9 % and the frames with an edge over 15 % from 139 to 129; 64 let single edges "
         "in the forward fold reach 7x their rest length"))
+    strain_final: float | None = Field(default=0.14, ge=0, description=(
+        "after the push out of the body, every edge still stretched beyond this fraction of its rest length (where the "
+        "skin's planes and the pushes held the limiter back: a crease, or cloth wrapped round a bulging skinned limb) "
+        "is shortened to it without regard for the skin, so that no edge of a simulated frame ends beyond it; the few "
+        "vertices this moves are left at most a few mm inside the body (the penetration check counts them) and go out "
+        "again in the next substep (None: off). On yoga's true body, frames 61-74, it took the T-shirt's worst edge "
+        "from 24 % to 14 % and left no vertex inside"))
+    final_iterations: int = Field(default=64, ge=1, le=10000, description="Gauss-Seidel sweeps of that last pass at most")
     tether_radius: float = Field(default=0.08, ge=0, description=(
         "motion constraints (NvCloth's, Unreal's 'max distance'): a garment vertex stays within this distance [m] of where "
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
@@ -198,6 +206,9 @@ class _Sim:
         self.strain = params.strain_limit
         self.strain_iterations = params.strain_iterations
         self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
+        self.final = (StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + params.strain_final))
+                      if params.strain_final is not None else None)
+        self.final_iterations = params.final_iterations
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
         """Directional strain limiting against gravity's sag: vertices taken from the highest
@@ -280,8 +291,9 @@ class _Sim:
         """Simulate `duration` [s] in `substeps` steps while the body goes from body0 to body1
         (V, 3); returns the garment's (positions, velocities) (N, 3) float32 and its fastest
         vertex's speed at the end [m/s]. After every solver step: the top-down sag limiter, the
-        motion constraints, strain limiting against the skin's tangent planes, then vertices
-        still inside the body put back on the skin."""
+        motion constraints, strain limiting against the skin's tangent planes, vertices still
+        inside the body put back on the skin, then the edges still beyond `strain_final`
+        shortened to it."""
         import warp as wp
 
         self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
@@ -309,6 +321,10 @@ class _Sim:
             q2, qd = self.limit_strain(q2, qd, vel, dt)
             if self.push_gap is not None:  # what is still inside goes out (only after the last substep
                 self.push_out(q2, qd, vel)  # let a T-shirt edge reach 4x its rest length in the fold)
+            if self.final is not None:  # and no edge stays beyond the final cap, skin or not
+                q3 = self.final(q2, self.final_iterations).positions
+                qd = qd + (q3 - q2) / dt
+                q2 = q3
             self.s0.particle_q.assign(q2.astype(np.float32))
             self.s0.particle_qd.assign(qd.astype(np.float32))
         xo = self.s0.particle_q.numpy().astype(np.float32)
@@ -336,7 +352,7 @@ class ClothEngine:
         for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(garment.material.model_dump_json().encode())
-        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations"}).encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations", "strain_final", "final_iterations"}).encode())
         key = h.hexdigest()
         if key not in self._sims:
             if len(self._sims) >= 2:  # a worker seldom alternates between more garments

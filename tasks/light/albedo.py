@@ -181,14 +181,15 @@ class RefineParams(TaskParams):
         "On 30 of yoga's true-body frames, 8 rounds at 1.7 left a white-balanced saturation error of 3.1 %, 10 plain "
         "rounds 4.1 %; 2.0 stalled at 6.7 %; 1.5 on 100 frames: 3.4 % after 8 rounds"))
     floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
-    white: Literal["light", "albedo"] = Field(default="light", description=(
+    white: Literal["light", "albedo"] = Field(default="albedo", description=(
         "how the one scale per colour channel that the frames cannot fix is set (a white balance): 'light', the light "
         "falling on the seen surface, averaged over the frames, is white (grey-world on the illumination, as a camera's "
         "white balance leaves footage); 'albedo', the statistical albedo's colour balance is kept (it carries the "
-        "colour of the light that falls on a surface most often). Both keep the statistical albedo's brightness"))
+        "colour of the light that falls on a surface most often). Both keep the statistical albedo's brightness. On yoga's "
+        "true body (warm key, cool fill) 'albedo' gives hue 1.3 %, saturation 7.5 %; 'light' hue 2.2 %, saturation 4.9 %"))
 
 
-@task(version=2)
+@task(version=1)
 def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previous: Albedo, initial: Albedo,
                   topology: MeshTopology, reference: PosedSurface, params: RefineParams) -> Albedo:
     """One round of alternating least squares between the albedo and the lights (beyond the
