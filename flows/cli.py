@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -600,12 +601,15 @@ def eval_(
         sequence = _sequence(seq, video, sequences)
         st = _store(store, write=True)
         progress = None if as_json else RichProgress(err, label=sequence.name)
-        with _runner(st, scheduler, workers, as_json) as runner:
-            try:
-                metrics = evaluate(sequence, st, runner, stage=stage, progress=progress)
-            finally:
-                if progress is not None:
-                    progress.close()
+        # with --json, stdout carries the JSON alone: what libraries print meanwhile (warp announces itself on
+        # first use) goes to stderr
+        with contextlib.redirect_stdout(sys.stderr) if as_json else contextlib.nullcontext():
+            with _runner(st, scheduler, workers, as_json) as runner:
+                try:
+                    metrics = evaluate(sequence, st, runner, stage=stage, progress=progress)
+                finally:
+                    if progress is not None:
+                        progress.close()
         if as_json:
             sys.stdout.write(json.dumps(metrics, sort_keys=True) + "\n")
         else:

@@ -111,6 +111,21 @@ def test_eval_json_is_one_flat_object(project):
     assert json.loads(out)["ingest.frames"] == 30
 
 
+def test_eval_json_keeps_what_libraries_print_off_stdout(project, monkeypatch):
+    import flows.pipeline
+
+    real = flows.pipeline.evaluate
+
+    def chatty(*args, **kwargs):
+        print("Warp 1.20.1 initialized:")  # as warp announces itself on first use
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(flows.pipeline, "evaluate", chatty)
+    res = cli.invoke(app, ["eval", "clip", "--stage", "ingest", "--json", "--scheduler", "sync"], catch_exceptions=False)
+    assert res.exit_code == 0 and json.loads(res.stdout)["frames"] == 30
+    assert "Warp" in res.stderr
+
+
 def test_unknown_sequence_lists_known_ones(project):
     code, out = run("augment", "nosuch", "--scheduler", "sync")
     assert code == 2 and "unknown sequence 'nosuch'" in out and "Known sequences: clip" in out

@@ -139,16 +139,18 @@ def test_strain_limiting_keeps_the_shirt_from_stretching_with_the_skin(rig, coar
     frames = [_pose(rig, a) for a in np.linspace(0.0, 0.6, 5)]
     engine = load_cloth_engine(EngineConfig())
     worst = {}
-    for limit in (None, 0.1):
-        p = SimParams(strain_limit=limit)
+    for limit, final in ((None, None), (None, 0.14), (0.1, 0.14)):
+        p = SimParams(strain_limit=limit, strain_final=final)
         st = drape(coarse_shirt, rig, frames[0], engine, DrapeParams(sim=p, settle_frames=2))
         top = [st.stretch_max]
         for k in range(1, len(frames)):
             st = simulate_frame(st, coarse_shirt, rig, frames[k - 1], frames[k], engine, p.model_copy(update={"frame": k}))
             top.append(st.stretch_max)
             assert st.inside_frac <= 0.01
-        worst[limit] = max(top)
-    assert worst[0.1] < 0.105 and worst[None] > 0.2, worst  # measured: 0.100 (the cap) vs 0.300
+        worst[limit, final] = max(top[1:])  # the simulated frames (the last pass runs in the solver's steps)
+    # measured: 0.100 (the cap) vs 0.53 unlimited; the last pass alone, left all the work, holds every edge near
+    # its own cap (0.1413: its 64 sweeps do not quite settle so many edges)
+    assert worst[0.1, 0.14] < 0.105 and worst[None, None] > 0.2 and worst[None, 0.14] < 0.145, worst
 
 
 def test_simulation_windows_cover_every_frame_once_with_their_preroll_and_overlap():
