@@ -225,7 +225,10 @@ def test_a_crossfade_mixes_two_windows_without_stretching_or_entering_the_body(r
 
     a = state(x + rng.normal(0, 0.003, x.shape))
     b = state(x * np.array([1.04, 1.04, 1.0]) + rng.normal(0, 0.003, x.shape))  # wider: 4 % stretched
-    out = crossfade(a, b, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.25))
+    from tasks.cloth.sim import SimParams
+
+    plain = SimParams(strain_final=None)  # the mix and the push out alone
+    out = crossfade(a, b, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.25, sim=plain))
     mix = 0.75 * a.positions.astype(np.float64) + 0.25 * b.positions
     moved = np.linalg.norm(out.positions - mix, axis=1) > 1e-5
     q = closest_points(rig.vertices, rig.faces, out.positions, 0.05)
@@ -235,7 +238,11 @@ def test_a_crossfade_mixes_two_windows_without_stretching_or_entering_the_body(r
     worst = max(edge_stretch(coarse_shirt.vertices, s.positions, coarse_shirt.faces).max() for s in (a, b))
     assert edge_stretch(coarse_shirt.vertices, mix, coarse_shirt.faces).max() <= worst + 1e-6
     assert out.frame == 5 and out.inside_frac <= 0.01
-    same = crossfade(a, a, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.5))
+    # by default the edges the noise and the push stretched beyond 14 % are shortened to it, nothing left inside
+    capped = crossfade(a, b, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.25))
+    assert edge_stretch(coarse_shirt.vertices, out.positions, coarse_shirt.faces).max() > 0.15
+    assert edge_stretch(coarse_shirt.vertices, capped.positions, coarse_shirt.faces).max() <= 0.1402 and capped.inside_frac <= 0.01
+    same = crossfade(a, a, coarse_shirt, rig, body, CrossfadeParams(frame=5, weight=0.5, sim=plain))
     q_a = closest_points(rig.vertices, rig.faces, a.positions, 0.05)
     outside = (q_a.face < 0) | (q_a.signed > 0)
     np.testing.assert_allclose(same.positions[outside], a.positions[outside], atol=1e-6)

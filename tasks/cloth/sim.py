@@ -206,8 +206,7 @@ class _Sim:
         self.strain = params.strain_limit
         self.strain_iterations = params.strain_iterations
         self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
-        self.final = (StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + params.strain_final))
-                      if params.strain_final is not None else None)
+        self.final = _final_limiter(garment, params.strain_final) if params.strain_final is not None else None
         self.final_iterations = params.final_iterations
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
@@ -733,13 +732,23 @@ class CrossfadeParams(TaskParams):
     sim: SimParams = SimParams()
 
 
+def _final_limiter(garment: Garment, strain: float) -> "StrainLimiter":
+    """The last strain pass's limiter for `garment`: every edge capped at (1 + strain) x rest."""
+    e = _edges(garment.faces)
+    rest = garment.vertices.astype(np.float64)
+    return StrainLimiter(e.astype(np.int64), np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1) * (1.0 + strain))
+
+
 @task(version=1, libraries=("warp-lang",))
 def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig, body: PosedBody,
               params: CrossfadeParams) -> ClothState:
     """The garment at a frame two simulation windows both simulated: their positions and
     velocities mixed, `weight` of the later one's, then the vertices the mix left inside the
-    body put back on its skin `sim.push_gap` out. The mix of two states is never stretched more
-    than the more stretched of them (every edge vector is the same mix of theirs). Quality
+    body put back on its skin `sim.push_gap` out, then, as after a solver step, the edges left
+    beyond `sim.strain_final` shortened to it. The mix itself is never stretched more than the
+    more stretched of the two states (every edge vector is the same mix of theirs), but where
+    the windows' garments lie on either side of a limb it lies inside, and the push out
+    stretched the edges of the vertices it moved (on yoga, up to 37 % on the true body). Quality
     checks as for a simulated frame, without the kinetic-energy spike test (the mix has no
     predecessor of its own)."""
     n = garment.vertices.shape
@@ -757,6 +766,8 @@ def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig
         c = closest_points(b, rig.faces, x, radius=0.05)
         inside = (c.face >= 0) & (c.signed < 0)
         x[inside] = c.point[inside] + gap * c.normal[inside]
+    if params.sim.strain_final is not None:
+        x = _final_limiter(garment, params.sim.strain_final)(x, params.sim.final_iterations).positions
     speed = float(np.sqrt((v ** 2).sum(1).max())) if len(v) else 0.0
     return assess(garment, x, v, b, rig.faces, params.frame, None, speed, params.sim)
 
