@@ -730,6 +730,10 @@ class CrossfadeParams(TaskParams):
     frame: int = Field(description="the frame (bookkeeping; in the key)")
     weight: float = Field(gt=0, lt=1, description="the later window's share of the positions and velocities")
     sim: SimParams = SimParams()
+    final_iterations: int = Field(default=512, ge=1, le=10000, description=(
+        "Gauss-Seidel sweeps of the last strain pass at most: more than a solver step's (`sim.final_iterations`), as a "
+        "whole patch the mix left inside a limb may have been pushed out at once (on the fitted yoga 64 left an edge "
+        "at 15.9 % in the fold)"))
 
 
 def _final_limiter(garment: Garment, strain: float) -> "StrainLimiter":
@@ -767,7 +771,7 @@ def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig
         inside = (c.face >= 0) & (c.signed < 0)
         x[inside] = c.point[inside] + gap * c.normal[inside]
     if params.sim.strain_final is not None:
-        x = _final_limiter(garment, params.sim.strain_final)(x, params.sim.final_iterations).positions
+        x = _final_limiter(garment, params.sim.strain_final)(x, params.final_iterations).positions
     speed = float(np.sqrt((v ** 2).sum(1).max())) if len(v) else 0.0
     return assess(garment, x, v, b, rig.faces, params.frame, None, speed, params.sim)
 
