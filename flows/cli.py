@@ -99,6 +99,27 @@ def _check_stage(stage: str | None) -> None:
         _fail(f"--stage {stage!r} is not a stage; stages are {', '.join(stage_names())}", 2)
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Everything written to stdout meanwhile goes to stderr: Python's sys.stdout and file
+    descriptor 1, which the local dask workers started meanwhile inherit."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no file descriptor 1 to move
+        saved = None
+    if saved is not None:
+        os.dup2(2, 1)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        sys.stderr.flush()
+        if saved is not None:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
 def _guard(fn: Callable[[], Any]) -> Any:
     try:
         return fn()
@@ -602,8 +623,8 @@ def eval_(
         st = _store(store, write=True)
         progress = None if as_json else RichProgress(err, label=sequence.name)
         # with --json, stdout carries the JSON alone: what libraries print meanwhile (warp announces itself on
-        # first use) goes to stderr
-        with contextlib.redirect_stdout(sys.stderr) if as_json else contextlib.nullcontext():
+        # first use), here or in the worker processes, goes to stderr
+        with _stdout_to_stderr() if as_json else contextlib.nullcontext():
             with _runner(st, scheduler, workers, as_json) as runner:
                 try:
                     metrics = evaluate(sequence, st, runner, stage=stage, progress=progress)
