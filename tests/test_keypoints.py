@@ -217,3 +217,45 @@ def test_turn_term_follows_the_detected_shoulder_and_hip_lines(rig):
     world[LANDMARKS.index("right_shoulder"), [0, 2]] = world[LANDMARKS.index("left_shoulder"), [0, 2]]
     dim = Target(target.mask, cam, 0, 360, dataclasses.replace(kp, visibility=vis, world=world), params).keypoints
     assert dim.turn_lines == []
+
+
+def test_lean_term_follows_the_detected_trunk_seen_from_the_side(rig):
+    """E_lean is zero at the detected trunk, c (1 - cos Δφ) as the trunk leans towards the
+    camera away from it, blind to a turn about the vertical (E_turn's part), and off where the
+    detector does not see the shoulders."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    params = EnergyParams(fit_height=360)
+    r = np.zeros((J, 3))
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r, depth_scale=1.0)
+    target = Target(_truth_mask(rig, cam, 0, np.zeros(3), r), cam, 0, 360, kp, params)
+    kt = target.keypoints
+    en = PoseEnergy(rig, poser, space, target, params, None)
+    no_lean = PoseEnergy(rig, poser, space, target, params.model_copy(update={"lean_weight": 0.0}), None)
+    side = cam.R[0].T @ np.array([1.0, 0.0, 0.0])  # the camera's x axis in the world: a lean towards it turns about this
+
+    def posed(axis: np.ndarray, deg: float) -> tuple[np.ndarray, float]:
+        q = r.copy()
+        q[0] = (Rotation.from_rotvec(np.radians(deg) * axis) * Rotation.from_rotvec(r[0])).as_rotvec()
+        x = space.from_pose(np.zeros(3), q)
+        _, _, _, p = en.pose(x)
+        return x, kt.lean_off(p.joints @ target.view.R.T + target.view.t)
+
+    assert kt.lean is not None and posed(side, 0.0)[1] < 1e-6
+    values = [posed(side, d)[1] for d in (10, 20, 40)]
+    assert np.all(np.diff(values) > 0)
+    assert values[1] == pytest.approx(0.99 * (1 - np.cos(np.radians(20))), rel=0.05)
+    assert posed(np.array([0.0, 0.0, 1.0]), 40.0)[1] < 2e-3  # turning about the vertical is not a lean
+    x, e = posed(side, 20.0)
+    assert en(x) - no_lean(x) == pytest.approx(params.lean_weight * e, rel=1e-6)
+    vis = kp.visibility.copy()
+    vis[LANDMARKS.index("left_shoulder")] = 0.3
+    assert Target(target.mask, cam, 0, 360, dataclasses.replace(kp, visibility=vis), params).keypoints.lean is None

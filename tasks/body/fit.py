@@ -12,8 +12,9 @@
 Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box, the bounding
 box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
 from the pose detector, E_kp (their 2D positions), E_depth (their front/back order about
-the hips) and E_turn (their 3D shoulder and hip lines seen from above: the body's turn about
-the vertical), tasks/body/keypoints.py; and, where the actor stands on a known floor,
+the hips), E_turn (their 3D shoulder and hip lines seen from above: the body's turn about
+the vertical) and E_lean (their hips-to-shoulders line seen from the side: the trunk's lean
+towards or away from the camera), tasks/body/keypoints.py; and, where the actor stands on a known floor,
 E_contact: of the feet that stood in the previous frame, one - the pivot - stays where it
 stood (the cheapest counts, so the other may swivel, drag or lift); and E_balance: the centre
 of mass, seen from above, stays inside the polygon the floor contacts span (a silhouette
@@ -161,6 +162,9 @@ class EnergyParams(TaskParams):
         "beyond the thesis: weight of E_turn, the detector's 3D shoulder and hip lines seen from above "
         "[px per unit of 1 - cos; 20 degrees off cost ~480 px]; 0: off"))
     turn_min: float = Field(default=0.1, ge=0, description="E_turn uses a line only where the detector's spans this much [m] seen from above")
+    lean_weight: float = Field(default=8000.0, ge=0, description=(
+        "beyond the thesis: weight of E_lean, the detector's 3D line from the hips to the shoulders seen from the side: "
+        "the trunk's lean towards or away from the camera [px per unit of 1 - cos, as E_turn]; 0: off"))
     contact_weight: float = Field(default=3000.0, ge=0, description=(
         "beyond the thesis: weight of E_contact, a foot that stood on the floor in the previous frame sliding over it "
         "[px per m]; only with `floor`; 0: off"))
@@ -443,11 +447,13 @@ class PoseEnergy:
         if self.p.reach_weight > 0:
             e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind, posed.rot)
         kt = self.target.keypoints
-        if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0):
+        if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0
+                               or self.p.lean_weight > 0):
             uv, z = self.target.view.project(posed.joints)
             e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
-            if self.p.turn_weight > 0:
-                e += self.p.turn_weight * kt.turn(posed.joints @ self.target.view.R.T + self.target.view.t)
+            if self.p.turn_weight > 0 or self.p.lean_weight > 0:
+                cam = posed.joints @ self.target.view.R.T + self.target.view.t
+                e += self.p.turn_weight * kt.turn(cam) + self.p.lean_weight * kt.lean_off(cam)
         if self.space.floor and self.p.balance_weight > 0:
             e += self.p.balance_weight * balance_excess(posed.proxy, self.p.contact_m, self.p.balance_margin)
         if self.anchors is not None and self.space.floor and self.p.contact_weight > 0:

@@ -5,7 +5,7 @@ behind it, nor which way the body turns about the vertical. MediaPipe's BlazePos
 landmarker whose model ships inside the `mediapipe` 0.10.14 wheel; nothing is downloaded)
 finds 33 landmarks per frame: image positions with a visibility, and hip-centred 3D positions
 in metres in the camera's axes ("world landmarks": x right, y down, z away from the camera).
-Three terms use them:
+Four terms use them:
 
 - E_kp (2D): Σ_j c_j σ² d_j² / (d_j² + σ²) over the shoulders, elbows, wrists, hips, knees
   and ankles, d_j the distance [px at the fitting resolution] between the fitted joint's
@@ -24,6 +24,14 @@ Three terms use them:
   `turn_min` [m] in that plane: c (1 - cos Δθ), Δθ the angle between the fitted line
   (left joint to right joint) and the detected one, c the lower of its two visibilities;
   smooth near the detection and bounded (at most 2) where the detector swaps left and right.
+- E_lean (the trunk's lean towards or away from the camera): the detector's 3D line from the
+  hips' centre to the shoulders' centre, seen from the side (its direction in the camera's
+  y-z plane), followed the true one within 1-6° (the standard deviation per 20 frames) over
+  the whole of yoga, the fold included; the silhouette barely sees such a lean, and the fit
+  leaned 20° towards the camera in warrior 2 (a nearer trunk looks wider, and made up for
+  shoulders fitted ~2 cm too narrow) and lagged the fold by 30°. Where all four landmarks are
+  seen and the line spans at least `turn_min` [m] in that plane: c (1 - cos Δφ), Δφ the angle
+  between the fitted line and the detected one, c the lowest of the four visibilities.
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 
@@ -62,6 +70,8 @@ _KP_MARKS = np.asarray([_LM[m] for _, m in JOINT_LANDMARKS])
 _DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.startswith("upperleg01")])
 _HIP_JOINTS = np.asarray([INDEX["upperleg01.L"], INDEX["upperleg01.R"]])
 _HIP_MARKS = np.asarray([_LM["left_hip"], _LM["right_hip"]])
+_SHOULDER_JOINTS = np.asarray([INDEX["upperarm01.L"], INDEX["upperarm01.R"]])
+_SHOULDER_MARKS = np.asarray([_LM["left_shoulder"], _LM["right_shoulder"]])
 #: the lines whose turn E_turn compares: (left joint, right joint), (left landmark, right landmark)
 _TURN_LINES = (
     ((INDEX["upperarm01.L"], INDEX["upperarm01.R"]), (_LM["left_shoulder"], _LM["right_shoulder"])),
@@ -92,7 +102,7 @@ class Keypoints:
 # --------------------------------------------------------------------------------------
 # the energy terms
 class KeypointTerms:
-    """E_kp and E_depth of one frame at the fitting resolution (see the module doc).
+    """E_kp, E_depth, E_turn and E_lean of one frame at the fitting resolution (see the module doc).
 
     keypoints: the frame's landmarks; scale: fitting / source pixels; sigma [px],
     min_visibility, depth_min [m], depth_share as in EnergyParams."""
@@ -118,6 +128,11 @@ class KeypointTerms:
             if keypoints.found and c >= min_visibility and np.hypot(*d) >= turn_min:
                 turn.append((joints, d / np.hypot(*d), float(c)))
         self.turn_lines = turn
+        self.lean: tuple[np.ndarray, float] | None = None
+        d = world[_SHOULDER_MARKS, 1:].mean(axis=0) - world[_HIP_MARKS, 1:].mean(axis=0)
+        c = float(vis[np.r_[_SHOULDER_MARKS, _HIP_MARKS]].min())
+        if keypoints.found and c >= min_visibility and np.hypot(*d) >= turn_min:
+            self.lean = (d / np.hypot(*d), c)
         self.active = bool(self.conf.any())
 
     def reprojection(self, joints_uv: np.ndarray) -> float:
@@ -142,6 +157,17 @@ class KeypointTerms:
             cos = float(d @ want / n) if n > 1e-9 else 0.0
             e += c * (1.0 - cos)
         return e
+
+
+    def lean_off(self, joints_cam: np.ndarray) -> float:
+        """E_lean [unitless, at most 2]: joints_cam (J, 3) all major joints in camera
+        coordinates [m] (x right, y down, z forward); 0 where the detector gave no trunk line."""
+        if self.lean is None:
+            return 0.0
+        want, c = self.lean
+        d = joints_cam[_SHOULDER_JOINTS, 1:].mean(axis=0) - joints_cam[_HIP_JOINTS, 1:].mean(axis=0)
+        n = np.hypot(*d)
+        return c * (1.0 - (float(d @ want / n) if n > 1e-9 else 0.0))
 
 
 def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
