@@ -66,7 +66,9 @@ def test_keypoint_reprojection_term_is_zero_at_the_truth_and_robust(rig):
     r[INDEX["upperarm01.L"]] = (0, -0.9, 0)
     kp = _landmarks(rig, cam, 0, np.zeros(3), r)
     mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
-    params = EnergyParams(fit_height=360)
+    # E_lean off: these landmarks' depths are the detector's, half the true ones, which tilts the trunk seen
+    # from the side (its own test is below)
+    params = EnergyParams(fit_height=360, lean_weight=0.0)
     target = Target(mask, cam, 0, 360, kp, params)
     kt = target.keypoints
     poser, space = Poser(rig), make_space(rig.heads, floor=True)
