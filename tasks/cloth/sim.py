@@ -9,7 +9,10 @@ newton supports for a deforming collider; kinematic body particles barely drag t
 After every solver step the cloth is strain-limited (Provot's isotropic limiter, each sweep
 followed by the push out of the body): the skinned body's surface stretches by up to 270 % under a
 raised arm, and VBD's few iterations let the cloth pressed onto it follow (single edges of a
-T-shirt reached 1,000 %); production cloth solvers cap strain the same way.
+T-shirt reached 1,000 %); production cloth solvers cap strain the same way. A last pass then
+shortens whatever edge the skin's planes and the pushes left beyond `strain_final` without
+regard for the skin (where the two constraints conflict, the stretch bar wins and a vertex may
+end a few mm inside the body, which the penetration check counts).
 
 One node per frame: the garment's state (positions, velocities) at the previous frame and the
 body at both frames in, the state at this frame out. Substep s of S sees the body linearly
