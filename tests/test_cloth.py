@@ -251,6 +251,42 @@ def test_a_crossfade_mixes_two_windows_without_stretching_or_entering_the_body(r
 
 
 @pytest.mark.body
+def test_a_skirts_hem_rides_free_of_the_thigh_it_was_bound_to_when_the_legs_part(rig, coarse_shirt):
+    """The motion constraints bind every garment vertex to the rest-body triangle it was
+    closest to; a skirt's hem is bound to one thigh or the other. In a forward split the
+    thighs part by more than the hem can span, and the hem must ride free of its anchors:
+    the constraints' radius grows with how far the vertex hung below the hips."""
+    from tasks.body.rig import Poser
+    from tasks.cloth.garment import GarmentParams, make_garment
+    from tasks.cloth.sim import DrapeParams, EngineConfig, PosedBody, SimParams, drape, hip_height, load_cloth_engine, simulate_frame
+
+    dress = make_garment(rig, GarmentParams(spec=GarmentSpec(source="dress"), subdivide=0))
+
+    def split(a: float) -> PosedBody:
+        r = np.zeros((J, 3))
+        r[INDEX["upperleg01.L"], 0], r[INDEX["upperleg01.R"], 0], r[INDEX["upperleg01.L"], 1] = a, -a, 0.6 * a
+        r[INDEX["lowerleg01.L"], 0] = -1.2 * a  # the front knee bent, as in a lunge
+        return PosedBody(vertices=Poser(rig).full(np.zeros(3), r), root_translation=np.zeros(3, np.float32), rotvecs=r.astype(np.float32))
+
+    frames = [split(a) for a in np.linspace(0.0, 1.4, 6)]
+    engine = load_cloth_engine(EngineConfig())
+    p = SimParams()
+    st = drape(dress, rig, frames[0], engine, DrapeParams(sim=p, settle_frames=2))
+    for k in range(1, len(frames)):
+        st = simulate_frame(st, dress, rig, frames[k - 1], frames[k], engine, p.model_copy(update={"frame": k}))
+        assert st.inside_frac <= 0.01 and st.stretch_max <= 0.145, (k, st.inside_frac, st.stretch_max)
+    sim = engine.sim(dress, rig, p)
+    held = p.tether_radius + p.tether_loose * sim.offset  # the radius without the hang
+    beyond = np.linalg.norm(st.positions - sim.anchors(frames[-1].vertices), axis=1) - held
+    below = dress.vertices[:, 2] < hip_height(rig)
+    # measured: 230 of the 1203 vertices, all of the skirt, up to 13 cm beyond where the thigh would have held them
+    assert (beyond > 0.05).sum() > 50 and not (beyond[~below] > 0.01).any() and beyond.max() < sim.radius.max()
+    # a T-shirt's hem hangs a few cm below the hips: its constraints barely change
+    shirt = engine.sim(coarse_shirt, rig, p)
+    assert np.max(shirt.radius - (p.tether_radius + p.tether_loose * shirt.offset)) < 0.06
+
+
+@pytest.mark.body
 def test_a_body_that_jumps_gets_the_garment_put_back_on_it(rig, coarse_shirt):
     """A fitted body that jumps 1.5 m in one frame tears any garment; it is put back on the
     body there and the frame flagged (or, with recover=False, the simulation stops)."""

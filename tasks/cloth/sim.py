@@ -39,6 +39,7 @@ from pydantic import Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
+from tasks.body.joints import INDEX
 from tasks.body.rig import Poser, Rig
 from tasks.cloth.garment import Garment, vertex_normals
 from tasks.cloth.query import closest_points, query_mesh, quiet_warp
@@ -91,6 +92,12 @@ class SimParams(TaskParams):
         "it sat on the rest body, carried along by the skin: a safety net against a garment sliding off (tighter "
         "radii force the skin's own skinning stretch onto the cloth when the arms rise; 0: off)"))
     tether_loose: float = Field(default=1.5, ge=0, description="the radius grows by this much per metre the vertex stood off the skin at rest (a skirt swings)")
+    tether_hang: float = Field(default=0.5, ge=0, description=(
+        "... and by this much per metre the vertex hung below the hip joints at rest: a skirt's hem, bound to the thigh "
+        "it was closest to, must be free to span the stance when the legs part. In yoga's warrior-2 lunge (true body, "
+        "frames 191-220), a dress hem held at 17 cm stretched the skirt's edges by 23 % and left 3.5 % of its vertices "
+        "inside the thighs; at 0.5 (35 cm at the hem) the worst edge was 10.3 % and none was inside. A T-shirt's hem "
+        "hangs a few cm below the hips"))
     push_gap: float | None = Field(default=0.002, ge=0, description=(
         "after each substep, garment vertices the solver left inside the body are put back on the skin this far out [m], "
         "their velocity into the skin removed (None: off)"))
@@ -150,6 +157,12 @@ class SimulationExploded(InputError):
 
 # --------------------------------------------------------------------------------------
 # the per-worker simulator
+def hip_height(rig: Rig) -> float:
+    """The height [m] of the hip joints (the heads of the thighs) on the rest body."""
+    h = np.asarray(rig.heads, np.float64)
+    return float(0.5 * (h[INDEX["upperleg01.L"], 2] + h[INDEX["upperleg01.R"], 2]))
+
+
 class EngineConfig(TaskParams):
     """The cloth simulator resource: which newton solver runs on which device."""
 
@@ -160,7 +173,8 @@ class EngineConfig(TaskParams):
 class _Sim:
     """newton model + VBD solver + collision pipeline for one garment on one body topology."""
 
-    def __init__(self, garment: Garment, body_vertices: np.ndarray, body_faces: np.ndarray, params: SimParams, device: str):
+    def __init__(self, garment: Garment, body_vertices: np.ndarray, body_faces: np.ndarray, params: SimParams, device: str,
+                 hips: float | None = None):
         import newton
         import warp as wp
 
@@ -195,7 +209,8 @@ class _Sim:
         self.tri = np.asarray(body_faces, np.int64)[q.face]
         self.bary = _barycentric(np.asarray(body_vertices, np.float64)[self.tri], q.point)
         self.offset = np.maximum(q.signed, 0.0)
-        self.radius = params.tether_radius + params.tether_loose * self.offset
+        hang = np.zeros(len(garment.vertices)) if hips is None else np.maximum(hips - garment.vertices[:, 2].astype(np.float64), 0.0)
+        self.radius = params.tether_radius + params.tether_loose * self.offset + params.tether_hang * hang
         self.body_faces = np.asarray(body_faces, np.int64)
         self.tethers = params.tether_radius > 0
         self.push_gap = params.push_gap
@@ -354,12 +369,12 @@ class ClothEngine:
         for a in (garment.vertices, garment.faces, rig.vertices, rig.faces):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(garment.material.model_dump_json().encode())
-        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations", "strain_final", "final_iterations"}).encode())
+        h.update(params.model_dump_json(include={"iterations", "contact_ke", "contact_kd", "contact_margin", "tether_radius", "tether_loose", "tether_hang", "sag_limit", "sag_band", "push_gap", "strain_limit", "strain_iterations", "strain_final", "final_iterations"}).encode())
         key = h.hexdigest()
         if key not in self._sims:
             if len(self._sims) >= 2:  # a worker seldom alternates between more garments
                 self._sims.pop(next(iter(self._sims)))
-            self._sims[key] = _Sim(garment, rig.vertices, rig.faces, params, self.config.device)
+            self._sims[key] = _Sim(garment, rig.vertices, rig.faces, params, self.config.device, hips=hip_height(rig))
         return self._sims[key]
 
 
