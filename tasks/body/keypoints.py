@@ -158,7 +158,6 @@ class KeypointTerms:
             e += c * (1.0 - cos)
         return e
 
-
     def lean_off(self, joints_cam: np.ndarray) -> float:
         """E_lean [unitless, at most 2]: joints_cam (J, 3) all major joints in camera
         coordinates [m] (x right, y down, z forward); 0 where the detector gave no trunk line."""

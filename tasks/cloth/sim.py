@@ -174,7 +174,7 @@ class _Sim:
     """newton model + VBD solver + collision pipeline for one garment on one body topology."""
 
     def __init__(self, garment: Garment, body_vertices: np.ndarray, body_faces: np.ndarray, params: SimParams, device: str,
-                 hips: float | None = None):
+                 hips: float):
         import newton
         import warp as wp
 
@@ -209,7 +209,7 @@ class _Sim:
         self.tri = np.asarray(body_faces, np.int64)[q.face]
         self.bary = _barycentric(np.asarray(body_vertices, np.float64)[self.tri], q.point)
         self.offset = np.maximum(q.signed, 0.0)
-        hang = np.zeros(len(garment.vertices)) if hips is None else np.maximum(hips - garment.vertices[:, 2].astype(np.float64), 0.0)
+        hang = np.maximum(hips - garment.vertices[:, 2].astype(np.float64), 0.0)  # below the hip joints [m]
         self.radius = params.tether_radius + params.tether_loose * self.offset + params.tether_hang * hang
         self.body_faces = np.asarray(body_faces, np.int64)
         self.tethers = params.tether_radius > 0
