@@ -148,11 +148,13 @@ class LightSpec(_Model):
     refine_frames: int = Field(default=60, ge=0, description=(
         "frames the refinement rounds solve lights on and refit the albedo from, evenly spread over the sequence "
         "(0: every frame); the statistical albedo and the final lights use every frame"))
-    white: Literal["light", "albedo"] = Field(default="albedo", description=(
-        "the colour balance the frames cannot fix (one scale per channel between albedo and lights): 'light', the "
-        "light on the actor averaged over the sequence is white, as a camera's white balance leaves footage; "
-        "'albedo', the statistical albedo's balance is kept (the thesis'). yoga, true body: 'albedo' hue error 1.3 %, "
-        "saturation 7.5 %; 'light' 2.2 %, 4.9 % (its lights sum to a slightly magenta white)"))
+    white: Literal["patch", "light", "albedo"] = Field(default="patch", description=(
+        "the colour balance the frames cannot fix (one scale per channel between albedo and lights): 'patch', the "
+        "actor's palest clothing (white or grey, if any) is taken for grey, else as 'albedo'; 'light', the light on "
+        "the actor averaged over the sequence is white, as a camera's white balance leaves footage; 'albedo', the "
+        "statistical albedo's balance is kept (the thesis'). It also sets the colour of the light the garment is "
+        "rendered under. yoga, true body: 'patch' hue error 1.4 %, saturation 4.3 %, the lights' colour within 0.03; "
+        "'albedo' 1.3 %, 7.5 %, 0.07; 'light' 2.2 %, 4.9 % (its lights sum to a slightly magenta white)"))
 
 
 class SequenceSpec(_Model):

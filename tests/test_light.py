@@ -48,12 +48,14 @@ class Scene:
     """A sphere of radius 0.3 m at (0, 0, 1), red on one half and blue on the other, turning
     a full circle about the vertical over `frames` frames."""
 
-    def __init__(self, frames: int = 8, lights: list[PointLight] = LIGHTS):
+    def __init__(self, frames: int = 8, lights: list[PointLight] = LIGHTS, band: tuple[float, float, float] | None = None):
         import trimesh
 
         sph = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
         self.faces = sph.faces.astype(np.int32)
         self.albedo = np.where((sph.vertices[:, 0] > 0)[:, None], RED, BLUE).astype(np.float32)
+        if band is not None:  # a third material along the meridians between the two halves
+            self.albedo[np.abs(sph.vertices[:, 0]) < 0.07] = band
         self.camera = _camera(frames)
         self.frames, self.masks, self.bodies = [], [], []
         for i in range(frames):
@@ -219,6 +221,57 @@ def test_the_white_light_gauge_sets_the_colour_balance_the_frames_cannot(coloure
     # under lights that do not, what is left is their own colour, less than the statistical albedo's bias
     for name in ("white", "coloured"):
         assert np.abs(balance[name, "light"] - 1).max() < 0.6 * np.abs(balance[name, "albedo"] - 1).max(), balance
+
+
+def test_white_patch_scales_make_the_palest_classes_grey_and_leave_coloured_actors_alone():
+    from tasks.light.albedo import PatchParams, white_patch
+
+    rng = np.random.default_rng(0)
+    tint = np.array([1.15, 1.0, 0.85])  # a warm light's colour, left in the albedo
+    rho = np.concatenate([np.full((300, 3), 0.7) * tint, np.tile([0.6, 0.12, 0.08], (600, 1)) * tint,
+                          np.tile([0.08, 0.25, 0.6], (600, 1)) * tint]) * rng.uniform(0.9, 1.1, (1500, 1))
+    label = np.repeat([0, 1, 2], [300, 600, 600])
+    seen = np.ones(1500, bool)
+    k = white_patch(rho, seen, label, PatchParams())
+    assert np.exp(np.log(k).mean()) == pytest.approx(1.0)  # the brightness is kept
+    grey = np.median(rho[:300] * k, axis=0)
+    assert np.ptp(grey) / grey.max() < 1e-6 and np.allclose(k / k.mean(), (1 / tint) / (1 / tint).mean())
+    # nothing pale (the white class unseen, or too small to trust): the balance is left as it is
+    assert np.array_equal(white_patch(rho, np.r_[np.zeros(300, bool), np.ones(1200, bool)], label, PatchParams()), np.ones(3))
+    assert np.array_equal(white_patch(rho, seen, label, PatchParams(min_frac=0.25)), np.ones(3))
+
+
+#: yoga's two lights: a warm key, a cool fill
+YOGA_LIGHTS = [PointLight(np.array([-2.4, -1.6, 1.8]), np.array([34.0, 22.0, 12.0])),
+               PointLight(np.array([2.4, -1.6, 1.4]), np.array([8.0, 16.0, 30.0]))]
+
+
+def test_the_white_patch_gauge_recovers_the_colours_under_coloured_light():
+    from tasks.light.albedo import PatchParams, balance_albedo
+
+    # the two-coloured sphere with white bands between its halves, under a warm key and a cool fill
+    sc = Scene(frames=8, lights=YOGA_LIGHTS, band=(0.7, 0.7, 0.7))
+    band = np.abs(sc.albedo[:, 0] - 0.7) < 1e-6
+    assert band.sum() > 0.1 * len(band)
+    samples = [sc.samples(i) for i in range(len(sc.frames))]
+    errs, balance, pale = {}, {}, {}
+    for white in ("patch", "albedo"):
+        a = _rounds(sc, samples, 8, white="albedo")
+        if white == "patch":
+            a = balance_albedo(a, PatchParams())
+        errs[white] = hsv_errors(linear_to_srgb(np.clip(a.rgb, 0, 1)), linear_to_srgb(sc.albedo))
+        k = np.median(sc.albedo[a.seen] / a.rgb[a.seen], axis=0)
+        balance[white] = np.abs(k / np.exp(np.log(k).mean()) - 1).max()  # the truth's channel scales against ours
+        c = np.median(a.rgb[band & a.seen], axis=0)
+        pale[white] = 1 - c.min() / c.max()
+    assert pale["patch"] < 0.08 < 0.25 < pale["albedo"], pale  # the statistical albedo keeps the key's warmth on white
+    assert balance["patch"] < 0.5 * balance["albedo"], balance
+    assert errs["patch"]["sat_err"] < 0.7 * errs["albedo"]["sat_err"] and errs["patch"]["hue_err"] < errs["albedo"]["hue_err"], errs
+    # an actor in nothing pale (a red and a blue half): the statistical balance, bit for bit
+    plain = Scene(frames=4, lights=COLOURED)
+    ps = [plain.samples(i) for i in range(4)]
+    a = _rounds(plain, ps, 2)
+    assert balance_albedo(a, PatchParams()) is a
 
 
 def test_refined_albedo_fills_unseen_vertices_is_deterministic_and_names_bad_input(scene, samples):

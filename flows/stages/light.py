@@ -18,7 +18,7 @@ from flows.media import write_png
 from flows.stages import Context
 from flows.stages.body import floor_of
 from schemas.errors import InputError
-from tasks.light.albedo import Albedo, AlbedoParams, RefineParams, estimate_albedo, refine_albedo
+from tasks.light.albedo import Albedo, AlbedoParams, PatchParams, RefineParams, balance_albedo, estimate_albedo, refine_albedo
 from tasks.light.illum import ChooseParams, LightParams, Lights, choose_albedo, light_system, solve_frame_lights
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
@@ -104,13 +104,16 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         albedo = ctx.add(Node(f"light/{tag}albedo/{r}", refine_albedo, STAGE,
                               inputs={"samples": [a_samples[f] for f in rounds_at], "shading": shading, "previous": albedos[-1],
                                       "initial": albedos[0], "topology": topo, "reference": unsteered[indices[0]]},
-                              params=RefineParams(white=spec.white)))
+                              params=RefineParams(white="light" if spec.white == "light" else "albedo")))
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
     fitted = [raw[f] for raw in rounds_raw for f in rounds_at]
     # the round whose lights fit best; lights solved with it again are the cached ones of that round
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(rounds_at))))
+    if spec.white == "patch":  # the actor's palest clothing taken for grey, once the rounds are done
+        albedo = ctx.add(Node(f"light/{tag}albedo/balanced", balance_albedo, STAGE, inputs={"albedo": Out(albedo.id)},
+                              params=PatchParams()))
     raw = solve("", Out(albedo.id), final=True)
     fps = float(ing.get("fps") or 25.0)
     reach = math.ceil(3 * SmoothParams.model_fields["sigma_s"].default * fps)  # the window: 3 sigma [frames]

@@ -24,7 +24,7 @@ sides is not the surface's own.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -182,11 +182,23 @@ class RefineParams(TaskParams):
         "rounds 4.1 %; 2.0 stalled at 6.7 %; 1.5 on 100 frames: 3.4 % after 8 rounds"))
     floor: float = Field(default=1e-4, gt=0, description="no channel of the refined albedo goes below this (linear)")
     white: Literal["light", "albedo"] = Field(default="albedo", description=(
-        "how the one scale per colour channel that the frames cannot fix is set (a white balance): 'light', the light "
-        "falling on the seen surface, averaged over the frames, is white (grey-world on the illumination, as a camera's "
-        "white balance leaves footage); 'albedo', the statistical albedo's colour balance is kept (it carries the "
-        "colour of the light that falls on a surface most often). Both keep the statistical albedo's brightness. On yoga's "
-        "true body (warm key, cool fill) 'albedo' gives hue 1.3 %, saturation 7.5 %; 'light' hue 2.2 %, saturation 4.9 %"))
+        "how the one scale per colour channel that the frames cannot fix is set in the rounds (a white balance): "
+        "'light', the light falling on the seen surface, averaged over the frames, is white (grey-world on the "
+        "illumination, as a camera's white balance leaves footage); 'albedo', the statistical albedo's colour balance "
+        "is kept (it carries the colour of the light that falls on a surface most often). Both keep the statistical "
+        "albedo's brightness. On yoga's true body (warm key, cool fill) 'albedo' gives hue 1.3 %, saturation 7.5 %; "
+        "'light' hue 2.2 %, saturation 4.9 %. `balance_albedo` can set it once more after the rounds"))
+
+
+class PatchParams(TaskParams):
+    max_sat: float = Field(default=0.35, gt=0, lt=1, description=(
+        "a class is pale enough to be taken for white or grey when its median albedo's saturation (1 - min / max of "
+        "the linear channels) is at most this. Under yoga's warm key its white shoes read 0.22, its skin 0.5 and more"))
+    min_frac: float = Field(default=0.01, gt=0, lt=1, description=(
+        "the pale classes must cover at least this fraction of the seen vertices together"))
+    min_bright: float = Field(default=0.3, ge=0, lt=1, description=(
+        "a pale class must reach this fraction of the 95th percentile of the albedo's brightest channel (dark greys' "
+        "chroma is mostly noise)"))
 
 
 @task(version=1)
@@ -261,6 +273,55 @@ def refine_albedo(samples: list[ColorSamples], shading: list[np.ndarray], previo
     log.info("albedo refined on %d frames: %d/%d vertices seen", len(samples), int(seen.sum()), V)
     return Albedo(rgb=rgb, hsv=rgb_to_hsv(rgb).astype(np.float32), label=initial.label, seen=seen, votes=count.astype(np.int32),
                   centres=initial.centres, frames=[int(s.frame) for s in samples], samples=int(count.sum()))
+
+
+def white_patch(rho: np.ndarray, seen: np.ndarray, label: np.ndarray, params: PatchParams) -> np.ndarray:
+    """(3,) per-channel scales, geometric mean 1, that make the palest classes of the albedo grey
+    (white-patch retinex, Land & McCann 1971, on the actor: white or grey clothing reflects
+    the light's own colour), or ones where no class is pale enough.
+
+    rho (V, 3) linear albedo; seen (V,) bool; label (V,) its statistical classes. A class is
+    pale when its seen vertices' median colour c_k has a saturation 1 - min/max of at most
+    params.max_sat and is not dark (its largest channel at least params.min_bright of the
+    95th percentile of the seen albedo's: a dark class's chroma is mostly noise). The pale
+    classes, together at least params.min_frac of the seen vertices, give the mean c of
+    their c_k weighted by their sizes (medians: a few stray vertices move no class), and the
+    scales are gm(c) / c_c. Where the actor wears nothing pale, the colour balance stays the
+    statistical albedo's (a brightly coloured class balanced to grey would tint everything
+    else)."""
+    ones = np.ones(3)
+    lab, col = label[seen], rho[seen]
+    if lab.size == 0:
+        return ones
+    bright = params.min_bright * float(np.percentile(col.max(axis=1), 95))
+    total, weight = np.zeros(3), 0
+    for k in np.unique(lab):
+        members = lab == k
+        c = np.median(col[members], axis=0)
+        if c.max() <= 0 or c.max() < bright or 1.0 - c.min() / c.max() > params.max_sat:
+            continue
+        total += c * members.sum()
+        weight += int(members.sum())
+    if weight < params.min_frac * lab.size or total.min() <= 0:
+        return ones
+    c = total / weight
+    return np.exp(np.log(c).mean()) / c
+
+
+@task(version=1)
+def balance_albedo(albedo: Albedo, params: PatchParams) -> Albedo:
+    """The albedo white-balanced so that its palest classes are grey (`white_patch`), once,
+    after the refinement rounds: the lights solved with it then carry the colour of the
+    light, as the actor's white clothing shows it. (Set in every round instead, the balance
+    and the rounds' own drift chased each other on yoga: the pale classes' colours swung
+    from round to round.) Where the actor wears nothing pale the albedo comes back as it is.
+    Quantised like `refine_albedo`'s."""
+    k = white_patch(albedo.rgb.astype(np.float64), albedo.seen, albedo.label, params)
+    if np.array_equal(k, np.ones(3)):
+        return albedo
+    rgb = (np.round(np.maximum(albedo.rgb * k[None], 0.0) * 65536.0) / 65536.0).astype(np.float32)
+    log.info("albedo white-balanced on its palest classes: channel scales %s", np.round(k, 4).tolist())
+    return replace(albedo, rgb=rgb, hsv=rgb_to_hsv(rgb).astype(np.float32))
 
 
 def _fill_unseen(rho: np.ndarray, seen: np.ndarray, label: np.ndarray, reference: PosedSurface,
