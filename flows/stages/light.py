@@ -108,7 +108,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
     fitted = [raw[f] for raw in rounds_raw for f in rounds_at]
-    # the round whose lights fit best; lights solved with it again are the cached ones of that round
+    # the round whose lights fit best; lights solved with it again are the cached ones of that round (unless the
+    # white balance below changes it: then every frame's lights are solved again, ~0.04 s each)
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(rounds_at))))
     if spec.white == "patch":  # the actor's palest clothing taken for grey, once the rounds are done

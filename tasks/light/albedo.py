@@ -312,10 +312,11 @@ def white_patch(rho: np.ndarray, seen: np.ndarray, label: np.ndarray, params: Pa
 def balance_albedo(albedo: Albedo, params: PatchParams) -> Albedo:
     """The albedo white-balanced so that its palest classes are grey (`white_patch`), once,
     after the refinement rounds: the lights solved with it then carry the colour of the
-    light, as the actor's white clothing shows it. (Set in every round instead, the balance
-    and the rounds' own drift chased each other on yoga: the pale classes' colours swung
-    from round to round.) Where the actor wears nothing pale the albedo comes back as it is.
-    Quantised like `refine_albedo`'s."""
+    light, as the actor's white clothing shows it. (A first version set the balance in every
+    round, from the mean of the pale classes' vertices rather than their medians: on yoga the
+    pale classes' colours swung from round to round and the hue error reached 13 %.) Where
+    the actor wears nothing pale the albedo comes back as it is. Quantised like
+    `refine_albedo`'s."""
     k = white_patch(albedo.rgb.astype(np.float64), albedo.seen, albedo.label, params)
     if np.array_equal(k, np.ones(3)):
         return albedo
