@@ -71,8 +71,9 @@ class Scene:
             self.bodies.append(PosedSurface(v, n))
         self.topology = MeshTopology(self.faces)
 
-    def samples(self, i: int, **kw) -> ColorSamples:
-        return sample_colors(self.frames[i], self.masks[i], self.bodies[i], self.topology, self.camera, SampleParams(frame=i, **kw))
+    def samples(self, i: int, keypoints=None, parts=None, **kw) -> ColorSamples:
+        return sample_colors(self.frames[i], self.masks[i], self.bodies[i], self.topology, self.camera, SampleParams(frame=i, **kw),
+                             keypoints=keypoints, parts=parts)
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +134,39 @@ def test_samples_respect_the_mask_and_occlusion(scene):
                          SampleParams(frame=0, inside_mask=False))
     centre_front = np.argmin(np.linalg.norm(scene.bodies[0].vertices - [0, -0.3, 1.0], axis=1))
     assert not both.valid[centre_front] and s.valid.sum() > 0
+
+
+def test_a_hand_held_far_from_the_detected_one_is_not_sampled(scene, samples):
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.body.keypoints import LANDMARKS, Keypoints
+    from tasks.light.sample import BodyParts
+
+    i, b = 1, scene.bodies[1]
+    hand = b.vertices[:, 1] < -0.15  # the sphere's front cap plays the right hand
+    parts = BodyParts(np.where(hand, MAJOR_JOINTS.index("wrist.R"), 0).astype(np.int8))
+    centre = scene.camera.project(b.vertices[hand].astype(np.float64).mean(0, keepdims=True), i)[0][0]
+    mark = {n: k for k, n in enumerate(LANDMARKS)}
+
+    def seen_at(uv, vis=1.0):
+        pts = np.zeros((len(LANDMARKS), 2), np.float32)
+        v = np.zeros(len(LANDMARKS), np.float32)
+        for name in ("right_index", "right_pinky"):
+            pts[mark[name]], v[mark[name]] = uv, vis
+        return Keypoints(uv=pts, visibility=v, world=np.zeros((len(LANDMARKS), 3), np.float32), found=True, frame=i, width=W, height=H)
+
+    base = samples[i]
+    assert (base.valid & hand).sum() > 20
+    # the tolerance, 30 px at 1080p, is 4.2 px in these 150-px-high frames
+    near = scene.samples(i, keypoints=seen_at(centre + [3.0, -2.0]), parts=parts, hand_px=30.0)
+    assert np.array_equal(near.valid, base.valid) and np.array_equal(near.rgb, base.rgb)  # where the detector sees it: kept
+    far = scene.samples(i, keypoints=seen_at(centre + [40.0, 0.0]), parts=parts, hand_px=30.0)
+    assert not (far.valid & hand).any() and np.array_equal(far.valid[~hand], base.valid[~hand])
+    unseen = scene.samples(i, keypoints=seen_at(centre + [40.0, 0.0], vis=0.2), parts=parts, hand_px=30.0)
+    assert np.array_equal(unseen.valid, base.valid)  # a hand the detector does not see is kept
+    off = scene.samples(i, keypoints=seen_at(centre + [40.0, 0.0]), parts=parts)  # the default: off
+    assert np.array_equal(off.valid, base.valid)
+    with pytest.raises(InputError, match="both the landmarks and the body parts, got only the landmarks"):
+        scene.samples(i, keypoints=seen_at(centre))
 
 
 def test_bad_inputs_are_named(scene):

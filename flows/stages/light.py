@@ -58,6 +58,9 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     camera: Out = ing["camera"]
     floor = floor_of(ctx)
     tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
+    # the fitted body's hands are checked against the detector's (a hand in front of the body is invisible to the
+    # silhouette fit); the true body's need no check
+    kps: dict[int, Out] = ctx.outputs["body"].get("keypoints") or {} if which == "fitted" else {}
     samples: dict[int, Out] = {}
     systems: dict[int, Out] = {}
     # the albedo rounds' own: the same nodes except where a per-joint pose keyframe steers the body
@@ -68,8 +71,10 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
             if name and unsteered[f] == bodies[f]:
                 a_samples[f], a_systems[f] = samples[f], systems[f]
                 continue
+            hands = {"keypoints": kps[f], "parts": topo} if f in kps else {}
             n = ctx.add(Node(f"light/{tag}samples/{name}{f:06d}", sample_colors, STAGE,
-                             inputs={"frame": ing["frames"][f], "mask": masks[f], "body": body, "topology": topo, "camera": camera},
+                             inputs={"frame": ing["frames"][f], "mask": masks[f], "body": body, "topology": topo, "camera": camera,
+                                     **hands},
                              params=SampleParams(frame=f, floor=floor), frame=f))
             smp[f] = Out(n.id)
             n = ctx.add(Node(f"light/{tag}system/{name}{f:06d}", light_system, STAGE,

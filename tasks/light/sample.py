@@ -10,6 +10,13 @@ background). Its colour is the frame's bilinearly interpolated *linear* RGB at i
 projection, unless a channel is near white (the sensor clipped it: under dynamic_light's
 bright back light the rim of the body saturates). Every vertex also gets its ambient-occlusion ratio [PG04] in this frame:
 hemisphere rays against the body (and the floor, where the world has one).
+
+Where the pose detector's landmarks are given and `hand_px` is set (beyond the thesis; off by
+default, see it), a hand the fitted body holds far from where the detector sees it is not
+sampled in that frame: the silhouette cannot see a hand in front of the body, and on yoga the
+fitted right wrist drifts 50-100 deg in the second half, its hand lying over the trousers
+(34-75 px from the detected hand, the true hand 12-17 px), and that hand's samples were two
+fifths of the fitted albedo's hue error.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ from pydantic import Field
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
+from tasks.body.joints import MAJOR_JOINTS
+from tasks.body.keypoints import LANDMARKS, Keypoints
 from tasks.camera import Camera
 from tasks.render.color import srgb_to_linear
 from tasks.render.embree import EPS, AOParams, Mesh, Scene, ambient_occlusion
@@ -45,6 +54,14 @@ class MeshTopology:
     """faces (F, 3) int32 of the body mesh (read from the synthetic RestBody or the fitting Rig)."""
 
     faces: np.ndarray
+
+
+@dataclass(frozen=True)
+class BodyParts:
+    """body_part (V,) int8: each vertex's dominant major joint (index into MAJOR_JOINTS); read
+    from the fitting Rig or the synthetic RestBody."""
+
+    body_part: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -71,6 +88,13 @@ class SampleParams(TaskParams):
     mask_erode_px: int = Field(default=2, ge=0, description="erosion of the actor's mask at 1080p, scaled with the frame height [px]")
     ao: AOParams = Field(default=AOParams(rays=32, max_dist=0.4), description="ambient occlusion: cosine-weighted rays, occluders within max_dist [m]")
     floor: bool = Field(default=False, description="the world has a floor at z = 0 (it occludes ambient light too)")
+    hand_px: float = Field(default=0.0, ge=0, description=(
+        "with the detector's landmarks: a hand whose vertices' centre projects farther than this [px at 1080p, scaled "
+        "with the frame height] from the detected hand (the mean of its index and pinky landmarks, both seen) is not "
+        "sampled in that frame (0: off, the default). On yoga the true hands lie 12-17 px from the detected ones "
+        "(median). At 30, on the fitted body: yoga hue 4.8 -> 3.2 %, saturation 9.5 -> 8.1 %, the lights as before; "
+        "dynamic_light hue 6.2 -> 3.9 %, but its circling light is then no longer followed (direction 21 -> 39 deg, "
+        "azimuth correlation 0.91 -> -0.47), so it stays off until that is understood"))
     saturated: float = Field(default=0.95, gt=0, le=1, description=(
         "drop samples with a linear channel at or above this (sRGB ~250 of 255): a clipped pixel's colour is not the surface's"))
 
@@ -125,13 +149,39 @@ def bilinear_linear(frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return ((c(y0, x0) * (1 - fx) + c(y0, x1) * fx) * (1 - fy) + (c(y1, x0) * (1 - fx) + c(y1, x1) * fx) * fy).astype(np.float32)
 
 
+def misplaced_hands(vertices: np.ndarray, parts: np.ndarray, keypoints: Keypoints, camera: Camera, frame: int,
+                    tolerance_px: float) -> np.ndarray:
+    """(V,) bool: the vertices of each hand (body part wrist.L / wrist.R of `parts` (V,)) whose
+    centre, vertices (V, 3) [m] projected by the camera of `frame`, lies farther than
+    tolerance_px [px] from the detector's hand: the mean of the hand's index and pinky
+    landmarks (uv scaled from the detector's frame size to the camera's), both with
+    visibility >= 0.5. A hand the detector does not see is kept."""
+    out = np.zeros(len(vertices), bool)
+    if not keypoints.found:
+        return out
+    scale = np.array([camera.width / max(keypoints.width, 1), camera.height / max(keypoints.height, 1)])
+    mark = {name: i for i, name in enumerate(LANDMARKS)}
+    for side, joint in (("left", "wrist.L"), ("right", "wrist.R")):
+        hand = parts == MAJOR_JOINTS.index(joint)
+        tips = [mark[f"{side}_index"], mark[f"{side}_pinky"]]
+        if not hand.any() or (keypoints.visibility[tips] < 0.5).any():
+            continue
+        seen = keypoints.uv[tips].astype(np.float64).mean(axis=0) * scale
+        uv, z = camera.project(vertices[hand].astype(np.float64).mean(axis=0, keepdims=True), frame)
+        if z[0] > 0 and np.linalg.norm(uv[0] - seen) > tolerance_px:
+            out |= hand
+    return out
+
+
 @task(version=1, libraries=("embreex", "opencv-python-headless"))
 def sample_colors(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topology: MeshTopology, camera: Camera,
-                  params: SampleParams) -> ColorSamples:
+                  params: SampleParams, keypoints: Keypoints | None = None, parts: BodyParts | None = None) -> ColorSamples:
     """Colour samples of the body's vertices in one frame.
 
     frame (H, W, 3) uint8 sRGB; mask (H, W) bool the actor's silhouette; body: the posed
-    surface of this frame; topology: its faces; camera: the sequence's cameras."""
+    surface of this frame; topology: its faces; camera: the sequence's cameras; keypoints
+    (the detector's landmarks of this frame) and parts (the body's vertex parts), both or
+    neither: a hand held far from the detected one is not sampled (`misplaced_hands`)."""
     i = params.frame
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
         raise InputError(f"frame {i}: must be (H, W, 3) uint8, got {frame.shape} {frame.dtype}")
@@ -155,6 +205,13 @@ def sample_colors(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topol
         cand = np.nonzero(valid)[0]
         vis = visible_vertices(v, n, topology.faces, centre)
         valid[cand] = vis[cand]
+    if (keypoints is None) != (parts is None):
+        raise InputError(f"frame {i}: the hands are checked with both the landmarks and the body parts, got only "
+                         f"{'the landmarks' if parts is None else 'the body parts'}")
+    if keypoints is not None and params.hand_px > 0 and valid.any():
+        if parts.body_part.shape != (len(v),):
+            raise InputError(f"frame {i}: the body parts cover {parts.body_part.shape}, the body has {len(v)} vertices")
+        valid &= ~misplaced_hands(v, parts.body_part, keypoints, camera, i, params.hand_px * H / 1080)
     if params.inside_mask and valid.any():
         r = int(round(params.mask_erode_px * H / 1080))
         m = mask.astype(np.uint8)
