@@ -155,6 +155,9 @@ class LightSpec(_Model):
         "statistical albedo's balance is kept (the thesis'). It also sets the colour of the light the garment is "
         "rendered under. yoga, true body: 'patch' hue error 1.4 %, saturation 4.3 %, the lights' colour within 0.03; "
         "'albedo' 1.3 %, 7.5 %, 0.07; 'light' 2.2 %, 4.9 % (its lights sum to a slightly magenta white)"))
+    hand_px: float = Field(default=0.0, ge=0, description=(
+        "with the pose detector's landmarks: leave a fitted hand out of the colour samples in the frames where it lies "
+        "farther than this [px at 1080p] from the detected hand (0: off; see tasks/light/sample.py for what 30 did)"))
 
 
 class SequenceSpec(_Model):

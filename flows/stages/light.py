@@ -75,7 +75,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
             n = ctx.add(Node(f"light/{tag}samples/{name}{f:06d}", sample_colors, STAGE,
                              inputs={"frame": ing["frames"][f], "mask": masks[f], "body": body, "topology": topo, "camera": camera,
                                      **hands},
-                             params=SampleParams(frame=f, floor=floor), frame=f))
+                             params=SampleParams(frame=f, floor=floor, hand_px=ctx.seq.spec.light.hand_px), frame=f))
             smp[f] = Out(n.id)
             n = ctx.add(Node(f"light/{tag}system/{name}{f:06d}", light_system, STAGE,
                              inputs={"samples": smp[f], "body": body, "topology": topo, "camera": camera},
