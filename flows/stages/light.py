@@ -58,8 +58,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     camera: Out = ing["camera"]
     floor = floor_of(ctx)
     tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
-    # the fitted body's hands are checked against the detector's (a hand in front of the body is invisible to the
-    # silhouette fit); the true body's need no check
+    # with light.hand_px set, the fitted body's hands are checked against the detector's (a hand in front of the
+    # body is invisible to the silhouette fit); the true body's need no check
     kps: dict[int, Out] = ctx.outputs["body"].get("keypoints") or {} if which == "fitted" else {}
     samples: dict[int, Out] = {}
     systems: dict[int, Out] = {}
