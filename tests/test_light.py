@@ -289,10 +289,8 @@ def test_the_white_patch_gauge_recovers_the_colours_under_coloured_light():
     assert band.sum() > 0.1 * len(band)
     samples = [sc.samples(i) for i in range(len(sc.frames))]
     errs, balance, pale = {}, {}, {}
-    for white in ("patch", "albedo"):
-        a = _rounds(sc, samples, 8, white="albedo")
-        if white == "patch":
-            a = balance_albedo(a, PatchParams())
+    rounds = _rounds(sc, samples, 8, white="albedo")
+    for white, a in (("patch", balance_albedo(rounds, PatchParams())), ("albedo", rounds)):
         errs[white] = hsv_errors(linear_to_srgb(np.clip(a.rgb, 0, 1)), linear_to_srgb(sc.albedo))
         k = np.median(sc.albedo[a.seen] / a.rgb[a.seen], axis=0)
         balance[white] = np.abs(k / np.exp(np.log(k).mean()) - 1).max()  # the truth's channel scales against ours

@@ -59,8 +59,10 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     floor = floor_of(ctx)
     tag = "" if which == ctx.seq.spec.light.geometry else f"{which}/"
     # with light.hand_px set, the fitted body's hands are checked against the detector's (a hand in front of the
-    # body is invisible to the silhouette fit); the true body's need no check
-    kps: dict[int, Out] = ctx.outputs["body"].get("keypoints") or {} if which == "fitted" else {}
+    # body is invisible to the silhouette fit); the true body's need no check. Off, the samples do not read the
+    # landmarks, so a new detection does not resample the frames
+    check_hands = which == "fitted" and ctx.seq.spec.light.hand_px > 0
+    kps: dict[int, Out] = (ctx.outputs["body"].get("keypoints") or {}) if check_hands else {}
     samples: dict[int, Out] = {}
     systems: dict[int, Out] = {}
     # the albedo rounds' own: the same nodes except where a per-joint pose keyframe steers the body

@@ -154,19 +154,17 @@ def misplaced_hands(vertices: np.ndarray, parts: np.ndarray, keypoints: Keypoint
     """(V,) bool: the vertices of each hand (body part wrist.L / wrist.R of `parts` (V,)) whose
     centre, vertices (V, 3) [m] projected by the camera of `frame`, lies farther than
     tolerance_px [px] from the detector's hand: the mean of the hand's index and pinky
-    landmarks (uv scaled from the detector's frame size to the camera's), both with
-    visibility >= 0.5. A hand the detector does not see is kept."""
+    landmarks (source-resolution pixels, like the camera's), both with visibility >= 0.5.
+    A hand the detector does not see is kept."""
     out = np.zeros(len(vertices), bool)
     if not keypoints.found:
         return out
-    scale = np.array([camera.width / max(keypoints.width, 1), camera.height / max(keypoints.height, 1)])
-    mark = {name: i for i, name in enumerate(LANDMARKS)}
     for side, joint in (("left", "wrist.L"), ("right", "wrist.R")):
         hand = parts == MAJOR_JOINTS.index(joint)
-        tips = [mark[f"{side}_index"], mark[f"{side}_pinky"]]
+        tips = [LANDMARKS.index(f"{side}_index"), LANDMARKS.index(f"{side}_pinky")]
         if not hand.any() or (keypoints.visibility[tips] < 0.5).any():
             continue
-        seen = keypoints.uv[tips].astype(np.float64).mean(axis=0) * scale
+        seen = keypoints.uv[tips].astype(np.float64).mean(axis=0)
         uv, z = camera.project(vertices[hand].astype(np.float64).mean(axis=0, keepdims=True), frame)
         if z[0] > 0 and np.linalg.norm(uv[0] - seen) > tolerance_px:
             out |= hand
