@@ -261,3 +261,66 @@ def test_lean_term_follows_the_detected_trunk_seen_from_the_side(rig):
     vis = kp.visibility.copy()
     vis[LANDMARKS.index("left_shoulder")] = 0.3
     assert Target(target.mask, cam, 0, 360, dataclasses.replace(kp, visibility=vis), params).keypoints.lean is None
+
+
+def test_hand_term_turns_the_wrist_towards_the_detected_hand(rig):
+    """The wrist's landmark says where the hand starts, not where it points: a hand hanging by
+    the thigh and bent towards the camera casts almost the silhouette of a straight one, and
+    E_hand (the fitted hand's centre against the mean of the detected index and pinky
+    landmarks) finds the bend."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseEnergy, PoseFitParams, Target, optimise_pose
+    from tasks.body.keypoints import HAND_LANDMARKS
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    r = np.zeros((J, 3))
+    r[INDEX["wrist.L"]] = (0.9, 0.0, 0.0)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    r = space.to_pose(space.from_pose(np.zeros(3), r), 0.0)[1]  # the fit's space has no twist about the bone
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    # the detected hand: both landmarks at the true hand's centre
+    posed = poser.pose(np.zeros(3), r)
+    lift = [0, 0, -posed.proxy[:, 2].min()]
+    part = rig.body_part == INDEX["wrist.L"]
+    hand = (poser.full(np.zeros(3), r)[part].mean(axis=0) + lift)[None]
+    uv_full, _ = cam.project(hand, 0)
+    marks = kp.uv.copy()
+    vis = kp.visibility.copy()
+    for m in HAND_LANDMARKS[0][1]:
+        marks[LANDMARKS.index(m)] = uv_full[0]
+        vis[LANDMARKS.index(m)] = 0.99
+    seen = Keypoints(uv=marks, visibility=vis, world=kp.world, found=True, frame=0, width=480, height=360)
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
+    params = EnergyParams(fit_height=360, lean_weight=0.0)
+    x_true = space.from_pose(np.zeros(3), r)
+    wrist = space.indices("wrist.L")
+    start = x_true.copy()
+    start[wrist] = space.from_pose(np.zeros(3), np.zeros((J, 3)))[wrist]
+
+    def fitted_bend(keypoints, hand_weight) -> float:
+        p = params.model_copy(update={"hand_weight": hand_weight})
+        target = Target(mask, cam, 0, 360, keypoints, p)
+        en = PoseEnergy(rig, poser, space, target, p, None)
+        x = optimise_pose(en, start, PoseFitParams(frame=0, energy=p, sweeps=2, block_evals=60), free=set(wrist))
+        got = space.to_pose(x, 0.0)[1][INDEX["wrist.L"]]
+        return float(np.degrees((Rotation.from_rotvec(got) * Rotation.from_rotvec(r[INDEX["wrist.L"]]).inv()).magnitude()))
+
+    # at the truth E_hand is ~0 (the landmarks are the hand's centre); the bend off costs it
+    target = Target(mask, cam, 0, 360, seen, params)
+    en = PoseEnergy(rig, poser, space, target, params, None)
+    w = en.hands
+
+    def cost(x) -> float:
+        posed = en.pose(x)[3]
+        hands = target.view.project(posed.joints[w] + np.einsum("hab,hb->ha", posed.rot[w], en.hand_offset))[0]
+        return target.keypoints.hands(hands)
+
+    assert target.keypoints.hand_conf.tolist() == [pytest.approx(0.99), 0.0]
+    # (~1.4 px off at the truth: the rigidly carried rest centre against the skinned one)
+    assert cost(x_true) < 5.0 < 20.0 < cost(start)
+
+    with_hand, without = fitted_bend(seen, 2.0), fitted_bend(seen, 0.0)
+    assert with_hand < 5 < 20 < without, (with_hand, without)  # measured 1.4 and 33 degrees

@@ -56,7 +56,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
-from tasks.body.keypoints import Keypoints, KeypointTerms
+from tasks.body.keypoints import HAND_LANDMARKS, Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
 from tasks.body.kernels import KernelPoser
 from tasks.body.rig import Posed, Poser, Rig, RigParams, build_rig, surface_normals
@@ -150,6 +150,9 @@ class EnergyParams(TaskParams):
     keypoint_weight: float = Field(default=2.0, ge=0, description=(
         "beyond the thesis: weight of E_kp, the detected 2D keypoints (tasks/body/keypoints.py) [px per px²]; "
         "0: off. Used only where the frame has keypoints"))
+    hand_weight: float = Field(default=1.0, ge=0, description=(
+        "beyond the thesis: weight of E_hand, the fitted hands' centres against the detected hands (the mean of "
+        "each hand's index and pinky landmarks) [px per px², with E_kp's σ]; 0: off"))
     keypoint_sigma: float = Field(default=10.0, gt=0, description="E_kp's robust scale σ [px at the fitting resolution]: a joint costs at most σ²")
     keypoint_min_visibility: float = Field(default=0.5, ge=0, le=1, description="landmarks the detector sees less surely than this are ignored")
     depth_weight: float = Field(default=3000.0, ge=0, description=(
@@ -386,6 +389,11 @@ class PoseEnergy:
         self.anchors: FootAnchors | None = None
         self.evals = 0
         self._memo: dict[bytes, float] = {}  # E at the parameters seen (the optimisers revisit their best points)
+        # E_hand: each hand's centre (the mean of its rest vertices) relative to its wrist's head
+        self.hands = np.asarray([INDEX[j] for j, _ in HAND_LANDMARKS])
+        self.hand_offset = np.stack([
+            rig.vertices[rig.body_part == j].astype(np.float64).mean(axis=0) - rig.heads[j].astype(np.float64)
+            if (rig.body_part == j).any() else np.zeros(3) for j in self.hands])
         self.lo = JOINT_LIMITS[:, :, 0].astype(np.float64)
         self.hi = JOINT_LIMITS[:, :, 1].astype(np.float64)
         w = np.ones(space.size)
@@ -448,9 +456,13 @@ class PoseEnergy:
             e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind, posed.rot)
         kt = self.target.keypoints
         if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0
-                               or self.p.lean_weight > 0):
+                               or self.p.lean_weight > 0 or self.p.hand_weight > 0):
             uv, z = self.target.view.project(posed.joints)
             e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
+            if self.p.hand_weight > 0 and kt.hand_conf.any():
+                w = self.hands
+                hands_uv, _ = self.target.view.project(posed.joints[w] + np.einsum("hab,hb->ha", posed.rot[w], self.hand_offset))
+                e += self.p.hand_weight * kt.hands(hands_uv)
             if self.p.turn_weight > 0 or self.p.lean_weight > 0:
                 cam = posed.joints @ self.target.view.R.T + self.target.view.t
                 e += self.p.turn_weight * kt.turn(cam) + self.p.lean_weight * kt.lean_off(cam)

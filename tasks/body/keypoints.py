@@ -5,7 +5,7 @@ behind it, nor which way the body turns about the vertical. MediaPipe's BlazePos
 landmarker whose model ships inside the `mediapipe` 0.10.14 wheel; nothing is downloaded)
 finds 33 landmarks per frame: image positions with a visibility, and hip-centred 3D positions
 in metres in the camera's axes ("world landmarks": x right, y down, z away from the camera).
-Four terms use them:
+Five terms use them:
 
 - E_kp (2D): Σ_j c_j σ² d_j² / (d_j² + σ²) over the shoulders, elbows, wrists, hips, knees
   and ankles, d_j the distance [px at the fitting resolution] between the fitted joint's
@@ -32,6 +32,13 @@ Four terms use them:
   shoulders fitted ~2 cm too narrow) and lagged the fold by 30°. Where all four landmarks are
   seen and the line spans at least `turn_min` [m] in that plane: c (1 - cos Δφ), Δφ the angle
   between the fitted line and the detected one, c the lowest of the four visibilities.
+
+- E_hand (2D): E_kp's Geman-McClure cost for each hand, d the distance between the fitted
+  hand's centre (the mean of its rest vertices, carried by the wrist bone) and the detected
+  hand (`hand_uv`: the mean of its index and pinky landmarks, both seen). The wrist's
+  landmark says where the hand starts, not which way it points; on yoga the detected hand
+  lay 12-17 px (median, 1080p) from the true one, the fitted one 34-75 px where its wrist
+  bent away.
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 
@@ -65,6 +72,10 @@ JOINT_LANDMARKS: tuple[tuple[str, str], ...] = tuple(
                       ("upperleg01", "hip"), ("lowerleg01", "knee"), ("foot", "ankle"))
 )
 _KP_JOINTS = np.asarray([INDEX[j] for j, _ in JOINT_LANDMARKS])
+#: (wrist joint, (index landmark, pinky landmark)) of each hand, left first
+HAND_LANDMARKS: tuple[tuple[str, tuple[str, str]], ...] = (
+    ("wrist.L", ("left_index", "left_pinky")), ("wrist.R", ("right_index", "right_pinky")))
+_HAND_MARKS = np.asarray([[LANDMARKS.index(a), LANDMARKS.index(b)] for _, (a, b) in HAND_LANDMARKS])
 _KP_MARKS = np.asarray([_LM[m] for _, m in JOINT_LANDMARKS])
 #: the subset whose depth relative to the hips E_depth orders (every pair but the hips)
 _DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.startswith("upperleg01")])
@@ -101,8 +112,17 @@ class Keypoints:
 
 # --------------------------------------------------------------------------------------
 # the energy terms
+def hand_uv(keypoints: Keypoints, min_visibility: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """The detected hands, HAND_LANDMARKS order: ((2, 2) float64 [px, source resolution]: the
+    mean of each hand's index and pinky landmarks; (2,) float64: the lower of their two
+    visibilities, 0 where it is below min_visibility or no person was found)."""
+    vis = np.asarray(keypoints.visibility, np.float64)[_HAND_MARKS].min(axis=1)
+    conf = np.where(vis >= min_visibility, vis, 0.0) if keypoints.found else np.zeros(len(_HAND_MARKS))
+    return np.asarray(keypoints.uv, np.float64)[_HAND_MARKS].mean(axis=1), conf
+
+
 class KeypointTerms:
-    """E_kp, E_depth, E_turn and E_lean of one frame at the fitting resolution (see the module doc).
+    """E_kp, E_hand, E_depth, E_turn and E_lean of one frame at the fitting resolution (see the module doc).
 
     keypoints: the frame's landmarks; scale: fitting / source pixels; sigma [px],
     min_visibility, depth_min [m], depth_share as in EnergyParams."""
@@ -114,6 +134,8 @@ class KeypointTerms:
         self.conf = np.where(c >= min_visibility, c, 0.0)
         self.uv = np.asarray(keypoints.uv, np.float64)[_KP_MARKS] * scale
         self.s2 = float(sigma) ** 2
+        hands, self.hand_conf = hand_uv(keypoints, min_visibility)
+        self.hand_uv = hands * scale
         world = np.asarray(keypoints.world, np.float64)
         m = world[_KP_MARKS[_DEPTH], 2] - world[_HIP_MARKS, 2].mean()
         hips_seen = keypoints.found and bool((vis[_HIP_MARKS] >= min_visibility).all())
@@ -133,12 +155,18 @@ class KeypointTerms:
         c = float(vis[np.r_[_SHOULDER_MARKS, _HIP_MARKS]].min())
         if keypoints.found and c >= min_visibility and np.hypot(*d) >= turn_min:
             self.lean = (d / np.hypot(*d), c)
-        self.active = bool(self.conf.any())
+        self.active = bool(self.conf.any() or self.hand_conf.any())
 
     def reprojection(self, joints_uv: np.ndarray) -> float:
         """E_kp [px²]: joints_uv (J, 3)->(J, 2) projections of all major joints [px, fitting res]."""
         d2 = ((joints_uv[_KP_JOINTS] - self.uv) ** 2).sum(axis=1)
         return float((self.conf * self.s2 * d2 / (d2 + self.s2)).sum())
+
+    def hands(self, hands_uv: np.ndarray) -> float:
+        """E_hand [px²]: hands_uv (2, 2) projections of the fitted hands' centres, left first
+        [px, fitting res]."""
+        d2 = ((np.asarray(hands_uv, np.float64) - self.hand_uv) ** 2).sum(axis=1)
+        return float((self.hand_conf * self.s2 * d2 / (d2 + self.s2)).sum())
 
     def depth_order(self, joints_depth: np.ndarray) -> float:
         """E_depth [m]: joints_depth (J,) camera depths of all major joints [m]."""
@@ -175,4 +203,4 @@ def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(keypoints.uv)[_KP_MARKS], np.asarray(keypoints.visibility)[_KP_MARKS] * keypoints.found
 
 
-__all__ = ["JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "joint_uv"]
+__all__ = ["HAND_LANDMARKS", "JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "hand_uv", "joint_uv"]

@@ -31,7 +31,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import MAJOR_JOINTS
-from tasks.body.keypoints import LANDMARKS, Keypoints
+from tasks.body.keypoints import HAND_LANDMARKS, Keypoints, hand_uv
 from tasks.camera import Camera
 from tasks.render.color import srgb_to_linear
 from tasks.render.embree import EPS, AOParams, Mesh, Scene, ambient_occlusion
@@ -157,16 +157,13 @@ def misplaced_hands(vertices: np.ndarray, parts: np.ndarray, keypoints: Keypoint
     landmarks (source-resolution pixels, like the camera's), both with visibility >= 0.5.
     A hand the detector does not see is kept."""
     out = np.zeros(len(vertices), bool)
-    if not keypoints.found:
-        return out
-    for side, joint in (("left", "wrist.L"), ("right", "wrist.R")):
+    seen, conf = hand_uv(keypoints, 0.5)
+    for (joint, _), at, c in zip(HAND_LANDMARKS, seen, conf):
         hand = parts == MAJOR_JOINTS.index(joint)
-        tips = [LANDMARKS.index(f"{side}_index"), LANDMARKS.index(f"{side}_pinky")]
-        if not hand.any() or (keypoints.visibility[tips] < 0.5).any():
+        if not hand.any() or c == 0:
             continue
-        seen = keypoints.uv[tips].astype(np.float64).mean(axis=0)
         uv, z = camera.project(vertices[hand].astype(np.float64).mean(axis=0, keepdims=True), frame)
-        if z[0] > 0 and np.linalg.norm(uv[0] - seen) > tolerance_px:
+        if z[0] > 0 and np.linalg.norm(uv[0] - at) > tolerance_px:
             out |= hand
     return out
 
