@@ -109,6 +109,9 @@ class SegmentSpec(_Model):
 
     camera: Literal["moving", "static"] = "moving"
     scale: float = Field(default=1.0, gt=0, le=1)
+    person: bool | None = Field(default=None, description=(
+        "add a learned person prior (BlazePose's segmentation, tasks/segment/person.py) to the cut and to GrabCut "
+        "keyframes; None: yes for footage, no for synthetic sequences (a clean render the learned tables cut well)"))
 
 
 class BodySpec(_Model):

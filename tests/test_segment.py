@@ -346,3 +346,76 @@ def test_motion_inputs_are_checked():
         learn_priors([f0], [m0], PriorParams(), [f1, f1])
     with pytest.raises(InputError, match="neighbour of keyframe 0"):
         learn_priors([f0], [m0], PriorParams(), [f1[:40]])
+
+
+def _person_prior(mask: np.ndarray, p_in: float = 0.95, p_out: float = 0.02) -> np.ndarray:
+    """A person prior as the detector's: p_in on the actor, p_out elsewhere (x 255, uint8)."""
+    return np.where(mask, round(p_in * 255), round(p_out * 255)).astype(np.uint8)
+
+
+def test_person_prior_cuts_off_an_actor_coloured_patch_touching_the_actor():
+    """A background patch of the actor's colour, touching the actor, joins the cut on colour
+    alone (keep_connected cannot drop it); the person prior, near 0 there, leaves it out, and
+    does not carve into the actor it covers."""
+    from tasks.segment.person import person_energies
+
+    f0, m0 = scene(40, 0)
+    f1, m1 = scene(40, 1)
+    patch = np.zeros_like(m1)
+    patch[30:44, 52:64] = True  # the ellipse's right edge is at x = 52
+    f1 = f1.copy()
+    f1[patch & ~m1] = (200, 80, 60)
+    pri = learn_priors([f0], [m0], PriorParams())
+    # (a noiseless render's colour tables are surer than footage's: the patch's exact actor colour
+    # costs 4.7 nats more as background than as foreground, beyond the default weight's -log(0.05) = 3)
+    params = GraphCutParams(sigma_p=3.0)
+    plain = segment_frame(f1, pri, params, prev=m0, prev2=m0)
+    with_prior = segment_frame(f1, pri, params, prev=m0, prev2=m0, person=_person_prior(m1))
+    assert (plain & patch & ~m1).sum() > 0.8 * (patch & ~m1).sum()
+    assert (with_prior & patch & ~m1).sum() < 0.1 * (patch & ~m1).sum()
+    assert mask_iou(with_prior, m1) > 0.95 > mask_iou(plain, m1)
+    # the energies: -log(1 - p), -log p with p clipped to [floor, 1 - floor]
+    e_bg, e_fg = person_energies(np.array([[0, 128, 255]], np.uint8), 0.05)
+    assert e_fg[0].tolist() == pytest.approx([-np.log(0.05), -np.log(128 / 255), -np.log(0.95)], rel=1e-5)
+    assert e_bg[0].tolist() == pytest.approx([-np.log(0.95), -np.log(1 - 128 / 255), -np.log(0.05)], rel=1e-5)
+    with pytest.raises(InputError, match=r"person must be an \(H, W\) = \(72, 96\) uint8 prior, got \(72, 95\) uint8"):
+        segment_frame(f1, pri, GraphCutParams(), person=np.zeros((72, 95), np.uint8))
+
+
+def test_person_prior_keeps_a_grabcut_keyframe_off_the_room_inside_its_rectangle():
+    from schemas.edits import MaskKeyframe
+    from tasks.segment.keyframes import KeyframeParams, keyframe_mask
+
+    f, m = scene(48, 3, h=96)
+    ys, xs = np.nonzero(m)
+    # a loose rectangle, and an actor-coloured shelf beside the actor inside it
+    rect = (int(xs.min()) - 14, int(ys.min()) - 4, int(np.ptp(xs)) + 29, int(np.ptp(ys)) + 9)
+    shelf = np.zeros_like(m)
+    shelf[60:66, rect[0]:int(xs.min()) - 3] = True
+    f = f.copy()
+    f[shelf] = (200, 80, 60)
+    edit = MaskKeyframe(frame=0, rect=rect)
+    plain = keyframe_mask(f, edit, KeyframeParams(frame=0))
+    got = keyframe_mask(f, edit, KeyframeParams(frame=0), person=_person_prior(m))
+    assert (plain & shelf).sum() > 0.5 * shelf.sum() and not (got & shelf).any()
+    assert mask_iou(got, m) > 0.9
+    # a prior that found no one leaves the rectangle to GrabCut alone
+    assert np.array_equal(keyframe_mask(f, edit, KeyframeParams(frame=0), person=np.zeros_like(m, np.uint8)), plain)
+
+
+def test_the_detectors_person_prior_covers_a_real_dancer():
+    """BlazePose's segmentation head on a DAVIS frame, against its ground-truth mask."""
+    from tests.conftest import shared_path
+    from tasks.body.detector import DetectorConfig, load_pose_detector
+    from tasks.segment.person import PersonParams, person_prior
+
+    d = shared_path("data", "real", "davis_dance_twirl")
+    frame = cv2.cvtColor(cv2.imread(str(d / "frames" / "00010.jpg")), cv2.COLOR_BGR2RGB)
+    truth = cv2.imread(str(d / "masks" / "00010.png"), cv2.IMREAD_GRAYSCALE) > 0
+    p = person_prior(frame, load_pose_detector(DetectorConfig(segmentation=True)), PersonParams(frame=10))
+    assert p.dtype == np.uint8 and p.shape == truth.shape
+    assert mask_iou(p >= 128, truth) > 0.75
+    with pytest.raises(InputError, match="started without segmentation"):
+        load_pose_detector(DetectorConfig()).person(frame)
+    with pytest.raises(InputError, match=r"frame 3: the person prior needs an \(H, W, 3\) uint8 RGB image"):
+        person_prior(frame[..., 0], load_pose_detector(DetectorConfig(segmentation=True)), PersonParams(frame=3))

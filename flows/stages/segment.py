@@ -7,17 +7,29 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.graph import FileInput, Node, Out, chain_order
+from flows.graph import FileInput, Node, Out, Resource, chain_order
 from flows.stages import Context
 from schemas.errors import InputError
 from store.hashing import file_digest
 from tasks.metrics import boundary_f, mask_iou
 from tasks.segment.baseline import GrabCutParams, grabcut_propagate
 from tasks.segment.graphcut import GraphCutParams, segment_frame
+from tasks.body.detector import DetectorConfig, load_pose_detector
 from tasks.segment.keyframes import HOW, KeyframeParams, ReadMaskParams, keyframe_mask, read_mask
+from tasks.segment.person import PersonParams, person_prior
 from tasks.segment.priors import PriorParams, learn_priors
 
 STAGE = "segment"
+#: BlazePose with its segmentation head, one per worker (the body stage's keypoint detector runs without it)
+PERSON = Resource(load_pose_detector, DetectorConfig(segmentation=True), packages=("mediapipe",))
+
+
+def uses_person(ctx: Context) -> bool:
+    """The sequence's `segment.person`, or by default: yes for footage, no for a synthetic sequence."""
+    spec = ctx.seq.spec.segment
+    if spec.person is not None:
+        return spec.person
+    return ctx.outputs.get("synth") is None
 
 
 def _file(path: Path, what: str) -> FileInput:
@@ -41,13 +53,20 @@ def build(ctx: Context) -> bool:
     frames: dict[int, Out] = ing["frames"]
     indices: list[int] = ing["indices"]
     seq = ctx.seq
+    person: dict[int, Out] = {}
+    if uses_person(ctx):
+        for f in indices:
+            node = ctx.add(Node(f"segment/person/{f:06d}", person_prior, STAGE, inputs={"frame": frames[f]},
+                                params=PersonParams(frame=f), resources={"detector": PERSON}, frame=f))
+            person[f] = Out(node.id)
     keys: dict[int, Out] = {}
     for edit in seq.edits.mask_keyframes:
         if edit.frame not in frames:
             raise InputError(f"mask keyframe at frame {edit.frame} is not a frame of {seq.name!r} (frames {indices[0]}..{indices[-1]})")
         files = {name: _file(seq.spec.resolve(p, seq.edits_path.parent), f"keyframe {edit.frame} {name}")
                  for name, p in (("mask", edit.mask), ("fg", edit.fg), ("bg", edit.bg)) if p is not None}
-        node = ctx.add(Node(f"segment/keyframe/{edit.frame:06d}", keyframe_mask, STAGE, inputs={"frame": frames[edit.frame]},
+        inputs = {"frame": frames[edit.frame]} | ({"person": person[edit.frame]} if person and edit.mask is None else {})
+        node = ctx.add(Node(f"segment/keyframe/{edit.frame:06d}", keyframe_mask, STAGE, inputs=inputs,
                             edits={"edit": edit}, files=files, params=KeyframeParams(frame=edit.frame), frame=edit.frame))
         keys[edit.frame] = Out(node.id)
     synth = ctx.outputs.get("synth")
@@ -91,6 +110,8 @@ def build(ctx: Context) -> bool:
             inputs = {"frame": frames[f], "priors": priors[used], "prev": prev, "prev2": prev2}
             if moving:
                 inputs["prev_frame"] = frames[before]
+            if person:
+                inputs["person"] = person[f]
             node = ctx.add(Node(
                 f"segment/mask/{f:06d}", segment_frame, STAGE, inputs=inputs, params=gc_params, frame=f,
             ))
@@ -117,7 +138,7 @@ def build(ctx: Context) -> bool:
                 node = ctx.add(Node(f"segment/grabcut/{f:06d}", grabcut_propagate, STAGE,
                                     inputs={"frame": frames[f], "prev": prev}, params=GrabCutParams(), frame=f))
                 baseline[f] = prev = Out(node.id)
-    ctx.outputs[STAGE] = {"masks": masks, "keyframes": order, "truth": truth, "baseline": baseline}
+    ctx.outputs[STAGE] = {"masks": masks, "keyframes": order, "truth": truth, "baseline": baseline, "person": person}
     return True
 
 

@@ -47,6 +47,8 @@ class DetectorConfig(TaskParams):
     between frames, so every frame's result depends on that frame alone)."""
 
     min_detection_confidence: float = Field(default=0.5, gt=0, lt=1)
+    segmentation: bool = Field(default=False, description=(
+        "also cut the person out (BlazePose's segmentation head): `person` gives its per-pixel probability"))
 
 
 class PoseDetector:
@@ -63,7 +65,7 @@ class PoseDetector:
                 raise InputError(f"{INSTALL} ({e})") from None
         self.config = config
         with _quiet_native_stderr():
-            self._pose = mp_pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=False,
+            self._pose = mp_pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=config.segmentation,
                                       min_detection_confidence=config.min_detection_confidence)
             self._pose.process(np.zeros((64, 64, 3), np.uint8))  # the first frame starts TFLite's delegate
 
@@ -82,6 +84,20 @@ class PoseDetector:
             world=np.asarray([[p.x, p.y, p.z] for p in wl], np.float32),
             found=True, frame=frame, width=w, height=h,
         )
+
+
+    def person(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) float32 in [0, 1]: the probability that each pixel of `rgb` (H, W, 3) uint8 is
+        the person's (all 0 where no person was found). Needs `segmentation` in the config."""
+        if not self.config.segmentation:
+            raise InputError("this detector was started without segmentation (DetectorConfig(segmentation=True))")
+        with self._lock, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*GetPrototype", category=UserWarning)
+            res = self._pose.process(np.ascontiguousarray(rgb))
+        m = res.segmentation_mask
+        if m is None or res.pose_landmarks is None:
+            return np.zeros(rgb.shape[:2], np.float32)
+        return np.clip(np.asarray(m, np.float32), 0.0, 1.0)
 
 
 def load_pose_detector(config: DetectorConfig) -> PoseDetector:

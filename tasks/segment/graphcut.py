@@ -20,6 +20,7 @@ from schemas.task import task
 from tasks.segment.features import FeatureParams, features, rescale_image, rescale_mask, upsample_mask
 from tasks.segment.motion import MotionParams, frame_motion, residual_bins, warp_mask
 from tasks.segment.priors import Priors
+from tasks.segment.person import person_energies
 
 
 class GraphCutParams(TaskParams):
@@ -66,6 +67,11 @@ class GraphCutParams(TaskParams):
     keep_connected: bool = Field(
         default=True, description="keep only the foreground regions that overlap the previous mask (the actor moves, it does not jump)"
     )
+    sigma_p: float = Field(default=1.0, ge=0, description=(
+        "beyond the thesis: weight of the learned person prior (tasks/segment/person.py), used where a frame has one"))
+    person_floor: float = Field(default=0.05, gt=0, lt=0.5, description=(
+        "the person prior's probabilities are clipped to [floor, 1 - floor]: a pixel it is sure of costs at most "
+        "sigma_p * -log(floor) to label otherwise"))
     features: FeatureParams = FeatureParams()
     motion: MotionParams = MotionParams()
 
@@ -82,11 +88,17 @@ def roi_energy(prev: np.ndarray, margin_frac: float) -> np.ndarray:
 
 
 def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, prev2: np.ndarray | None,
-                   params: GraphCutParams, residual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, object]:
+                   params: GraphCutParams, residual: np.ndarray | None = None,
+                   person: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, object]:
     """(E_bg, E_fg) (H, W) float32 and the frame's features; `prev`, `prev2` already carried
-    to the current frame; `residual` (H, W) px of motion.frame_motion, or None."""
+    to the current frame; `residual` (H, W) px of motion.frame_motion, or None; `person`
+    (H, W) uint8 the person prior (p x 255), or None."""
     ft = features(frame, params.features)
     e = [params.sigma_c * priors.colour[a][ft.colour] + params.sigma_g * priors.grad[a][ft.grad] for a in (0, 1)]
+    if person is not None and params.sigma_p > 0:
+        pe = person_energies(person, params.person_floor)
+        for a in (0, 1):
+            e[a] = e[a] + params.sigma_p * pe[a]
     if residual is not None and params.sigma_r > 0:
         if priors.motion.shape != (2, params.motion.bins):
             raise InputError(f"priors.motion has shape {priors.motion.shape}, the params ask for (2, {params.motion.bins}) bins")
@@ -106,15 +118,18 @@ def unary_energies(frame: np.ndarray, priors: Priors, prev: np.ndarray | None, p
 @task(version=3, libraries=("opencv-python-headless", "PyMaxflow"))
 def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
                   prev: np.ndarray | None = None, prev2: np.ndarray | None = None,
-                  prev_frame: np.ndarray | None = None) -> np.ndarray:
+                  prev_frame: np.ndarray | None = None, person: np.ndarray | None = None) -> np.ndarray:
     """`frame` (H, W, 3) uint8 -> (H, W) bool foreground mask. `prev`, `prev2`: the two
     previous frames' masks (H, W) bool, or None at the start of a chain; `prev_frame`: the
     previous frame's image (H, W, 3) uint8 (in chain order), or None for a fixed camera and
-    no motion term."""
+    no motion term; `person`: the frame's person prior (H, W) uint8 (tasks/segment/person.py),
+    or None."""
     H, W = frame.shape[:2]
     for name, m in (("prev", prev), ("prev2", prev2)):
         if m is not None and (m.shape != (H, W) or m.dtype != bool):
             raise InputError(f"{name} must be an (H, W) = ({H}, {W}) bool mask, got {m.shape} {m.dtype}")
+    if person is not None and (person.shape != (H, W) or person.dtype != np.uint8):
+        raise InputError(f"person must be an (H, W) = ({H}, {W}) uint8 prior, got {person.shape} {person.dtype}")
     if prev_frame is not None and prev_frame.shape != frame.shape:
         raise InputError(f"prev_frame must have the frame's shape {frame.shape}, got {prev_frame.shape}")
     if abs(priors.scale - params.scale) > 1e-9:
@@ -124,12 +139,13 @@ def segment_frame(frame: np.ndarray, priors: Priors, params: GraphCutParams,
         frame = rescale_image(frame, s)
         prev, prev2 = (rescale_mask(m, s) if m is not None else None for m in (prev, prev2))
         prev_frame = rescale_image(prev_frame, s) if prev_frame is not None else None
-        return upsample_mask(_segment(frame, priors, params, prev, prev2, prev_frame), (H, W))
-    return _segment(frame, priors, params, prev, prev2, prev_frame)
+        person = rescale_image(person, s) if person is not None else None
+        return upsample_mask(_segment(frame, priors, params, prev, prev2, prev_frame, person), (H, W))
+    return _segment(frame, priors, params, prev, prev2, prev_frame, person)
 
 
 def _segment(frame: np.ndarray, priors: Priors, params: GraphCutParams, prev: np.ndarray | None,
-             prev2: np.ndarray | None, prev_frame: np.ndarray | None) -> np.ndarray:
+             prev2: np.ndarray | None, prev_frame: np.ndarray | None, person: np.ndarray | None = None) -> np.ndarray:
     H, W = frame.shape[:2]
     residual = None
     if prev_frame is not None:
@@ -147,18 +163,19 @@ def _segment(frame: np.ndarray, priors: Priors, params: GraphCutParams, prev: np
         frame, prev = frame[box], prev[box]
         prev2 = prev2[box] if prev2 is not None else None
         residual = residual[box] if residual is not None else None
+        person = person[box] if person is not None else None
     else:
         box = (slice(0, H), slice(0, W))
-    out[box] = _cut(frame, priors, params, prev, prev2, residual)
+    out[box] = _cut(frame, priors, params, prev, prev2, residual, person)
     return out
 
 
 def _cut(frame: np.ndarray, priors: Priors, params: GraphCutParams, prev: np.ndarray | None,
-         prev2: np.ndarray | None, residual: np.ndarray | None) -> np.ndarray:
+         prev2: np.ndarray | None, residual: np.ndarray | None, person: np.ndarray | None = None) -> np.ndarray:
     import maxflow
 
     H, W = frame.shape[:2]
-    e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params, residual)
+    e_bg, e_fg, ft = unary_energies(frame, priors, prev, prev2, params, residual, person)
     g = maxflow.Graph[float]()
     nodes = g.add_grid_nodes((H, W))
     right = np.zeros((H, W), np.float64)
