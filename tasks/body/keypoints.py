@@ -32,13 +32,13 @@ Five terms use them:
   shoulders fitted ~2 cm too narrow) and lagged the fold by 30°. Where all four landmarks are
   seen and the line spans at least `turn_min` [m] in that plane: c (1 - cos Δφ), Δφ the angle
   between the fitted line and the detected one, c the lowest of the four visibilities.
-
 - E_hand (2D): E_kp's Geman-McClure cost for each hand, d the distance between the fitted
   hand's centre (the mean of its rest vertices, carried by the wrist bone) and the detected
   hand (`hand_uv`: the mean of its index and pinky landmarks, both seen). The wrist's
   landmark says where the hand starts, not which way it points; on yoga the detected hand
   lay 12-17 px (median, 1080p) from the true one, the fitted one 34-75 px where its wrist
-  bent away.
+  bent away; with E_hand 3-26 px (MPJPE 83.6 -> 79.1 mm; a position, not the hand's offset
+  from the wrist, which gave 94.5 mm).
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 
