@@ -37,8 +37,8 @@ Five terms use them:
   hand (`hand_uv`: the mean of its index and pinky landmarks, both seen). The wrist's
   landmark says where the hand starts, not which way it points; on yoga the detected hand
   lay 12-17 px (median, 1080p) from the true one, the fitted one 34-75 px where its wrist
-  bent away; with E_hand 3-26 px (MPJPE 83.6 -> 79.1 mm; a position, not the hand's offset
-  from the wrist, which gave 94.5 mm).
+  bent away; with E_hand at weight 1, 3-26 px (MPJPE 83.6 -> 79.1 mm; weight 2: 90.3 mm;
+  the hand's offset from the wrist in place of its position, weight 2: 94.5 mm).
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 
