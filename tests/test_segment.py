@@ -419,3 +419,24 @@ def test_the_detectors_person_prior_covers_a_real_dancer():
         load_pose_detector(DetectorConfig()).person(frame)
     with pytest.raises(InputError, match=r"frame 3: the person prior needs an \(H, W, 3\) uint8 RGB image"):
         person_prior(frame[..., 0], load_pose_detector(DetectorConfig(segmentation=True)), PersonParams(frame=3))
+
+
+@pytest.mark.body
+def test_person_prior_joins_the_cut_where_the_spec_asks_and_footage_by_default(tmp_path, store):
+    from flows import sequences
+    from flows.stages.segment import uses_person
+
+    d = tmp_path / "sequences"
+    d.mkdir()
+    spec = "name: p\nsource: {kind: synthetic, recipe: yoga, params: {frames: 3, width: 64, height: 36, spp: 1, truth_keyframes: 1}}\n"
+    (d / "p.yaml").write_text(spec + "segment: {person: true}\n")
+    (d / "q.yaml").write_text(spec.replace("name: p", "name: q"))
+    ctx_p, _ = run_seq(sequences.load("p", d), store)
+    ctx_q, _ = run_seq(sequences.load("q", d), store)
+    assert uses_person(ctx_p) and not uses_person(ctx_q)  # a synthetic sequence goes without it unless asked
+    nodes = ctx_p.graph.nodes
+    assert sorted(n for n in nodes if n.startswith("segment/person/")) == [f"segment/person/{i:06d}" for i in range(3)]
+    assert nodes["segment/mask/000001"].inputs["person"].node == "segment/person/000001"
+    assert "person" not in ctx_q.graph.nodes["segment/mask/000001"].inputs
+    prior = ctx_p.read(ctx_p.outputs["segment"]["person"][1], np.ndarray)
+    assert prior.shape == (36, 64) and prior.dtype == np.uint8
