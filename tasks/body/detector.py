@@ -19,9 +19,9 @@ from tasks.body.keypoints import Keypoints
 
 #: the pinned release: the last whose wheel carries the pose models (later ones download them)
 MEDIAPIPE = "mediapipe==0.10.14"
-INSTALL = (f"the keypoint detector needs {MEDIAPIPE}: `make setup` installs it "
-           f"(by hand: pip install --no-deps {MEDIAPIPE}), or set `body: {{keypoints: false}}` in the sequence's YAML "
-           "to fit from silhouettes alone, as the thesis does")
+INSTALL = (f"the keypoint detector and the person prior need {MEDIAPIPE}: `make setup` installs it "
+           f"(by hand: pip install --no-deps {MEDIAPIPE}), or set `body: {{keypoints: false}}` and `segment: {{person: false}}` "
+           "in the sequence's YAML to fit and cut from silhouettes and colours alone, as the thesis does")
 
 
 @contextlib.contextmanager
