@@ -119,6 +119,18 @@ def tiny_seq(tmp_path, edits_yaml: str | None = None, truth: int = 0, frames: in
     return sequences.load("t", d)
 
 
+def two_specs(tmp_path, names: tuple[str, str], frames: int, override: str):
+    """A folder with two tiny synthetic yoga specs: names[0] with the YAML line `override`,
+    names[1] without it."""
+    d = tmp_path / "sequences"
+    d.mkdir()
+    spec = ("source: {kind: synthetic, recipe: yoga, params: "
+            f"{{frames: {frames}, width: 64, height: 36, spp: 1, truth_keyframes: 1}}}}\n")
+    (d / f"{names[0]}.yaml").write_text(f"name: {names[0]}\n" + spec + override + "\n")
+    (d / f"{names[1]}.yaml").write_text(f"name: {names[1]}\n" + spec)
+    return d
+
+
 def run_seq(seq, store):
     from flows.pipeline import augment
     from flows.run import Runner
@@ -166,11 +178,7 @@ def test_segment_stage_keyframe_edits_recompute_only_their_chains(tmp_path, stor
 def test_static_camera_spec_drops_the_motion_inputs_and_sets_the_scale(tmp_path, store):
     from flows import sequences
 
-    d = tmp_path / "sequences"
-    d.mkdir()
-    spec = "name: s\nsource: {kind: synthetic, recipe: yoga, params: {frames: 4, width: 64, height: 36, spp: 1, truth_keyframes: 1}}\n"
-    (d / "s.yaml").write_text(spec + "segment: {camera: static, scale: 0.5}\n")
-    (d / "m.yaml").write_text(spec.replace("name: s", "name: m"))
+    d = two_specs(tmp_path, ("s", "m"), 4, "segment: {camera: static, scale: 0.5}")
     nodes = {name: run_seq(sequences.load(name, d), store)[0].graph.nodes for name in ("s", "m")}
     static = nodes["s"]["segment/mask/000001"]
     assert "prev_frame" not in static.inputs and static.params.scale == 0.5
@@ -422,15 +430,11 @@ def test_the_detectors_person_prior_covers_a_real_dancer():
 
 
 @pytest.mark.body
-def test_person_prior_joins_the_cut_where_the_spec_asks_and_footage_by_default(tmp_path, store):
+def test_person_prior_joins_the_cut_where_the_spec_asks_and_synthetic_sequences_go_without(tmp_path, store):
     from flows import sequences
     from flows.stages.segment import uses_person
 
-    d = tmp_path / "sequences"
-    d.mkdir()
-    spec = "name: p\nsource: {kind: synthetic, recipe: yoga, params: {frames: 3, width: 64, height: 36, spp: 1, truth_keyframes: 1}}\n"
-    (d / "p.yaml").write_text(spec + "segment: {person: true}\n")
-    (d / "q.yaml").write_text(spec.replace("name: p", "name: q"))
+    d = two_specs(tmp_path, ("p", "q"), 3, "segment: {person: true}")
     ctx_p, _ = run_seq(sequences.load("p", d), store)
     ctx_q, _ = run_seq(sequences.load("q", d), store)
     assert uses_person(ctx_p) and not uses_person(ctx_q)  # a synthetic sequence goes without it unless asked
