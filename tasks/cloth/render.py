@@ -160,6 +160,7 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
     ys = ys.ravel().astype(np.float32)
     scene = Scene([body_mesh, cloth])
     body_only = Scene([body_mesh])
+    cloth_only = Scene([cloth])
     try:
         o, d = camera_rays(view, np.stack([xs + 0.5, ys + 0.5], axis=1))
         g = scene.intersect(o, d)
@@ -186,11 +187,7 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
             prim = g["prim"][shade_px].copy()
             u, v, t = g["u"][shade_px].copy(), g["v"][shade_px].copy(), g["t"][shade_px].copy()
             if miss.size:
-                only = Scene([cloth])
-                try:
-                    hh = only.intersect(o[miss], d[miss])
-                finally:
-                    only.close()
+                hh = cloth_only.intersect(o[miss], d[miss])
                 j = np.searchsorted(shade_px, miss)
                 ok = hh["prim"] >= 0
                 prim[j[ok]], u[j[ok]], v[j[ok]], t[j[ok]] = hh["prim"][ok], hh["u"][ok], hh["v"][ok], hh["t"][ok]
@@ -249,8 +246,14 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
                 if not li.size:
                     continue
                 e = (cos[li] / dist[li] ** 2) * float(np.asarray(inten).mean())
-                ob = body_only.occluded(pb[li] + nb[li] * EPS, ldir[li], dist[li] - 2 * EPS)
-                oa = scene.occluded(pb[li] + nb[li] * EPS, ldir[li], dist[li] - 2 * EPS)
+                org, dl, tl = pb[li] + nb[li] * EPS, ldir[li], dist[li] - 2 * EPS
+                ob = body_only.occluded(org, dl, tl)
+                # blocked with the garment = blocked by the body or by the garment: only the
+                # rays the body leaves free are cast again, against the garment alone
+                oa = ob.copy()
+                free = np.nonzero(~ob)[0]
+                if free.size:
+                    oa[free] = cloth_only.occluded(org[free], dl[free], tl[free])
                 without[li] += np.where(ob, 0.0, e)
                 with_g[li] += np.where(oa, 0.0, e)
             shade_b[bi] = np.where(without > 1e-12, with_g / np.maximum(without, 1e-12), 1.0)
@@ -267,6 +270,7 @@ def render_garment(state: ClothState, garment: Garment, body: PosedBody, rig: Ri
     finally:
         scene.close()
         body_only.close()
+        cloth_only.close()
     alpha = cov
     lin = np.concatenate([rgb * alpha[:, None], alpha[:, None]], axis=1).reshape(h, w, 4)
     srgb = linear_to_srgb8(rgb.reshape(h, w, 3)).astype(np.float32)
