@@ -158,6 +158,10 @@ class LightSpec(_Model):
         "statistical albedo's balance is kept (the thesis'). It also sets the colour of the light the garment is "
         "rendered under. yoga, true body: 'patch' hue error 1.4 %, saturation 4.3 %, the lights' colour within 0.03; "
         "'albedo' 1.3 %, 7.5 %, 0.07; 'light' 2.2 %, 4.9 % (its lights sum to a slightly magenta white)"))
+    radius: float | None = Field(default=None, gt=0, description=(
+        "distance [m] of the candidate lights from the body's centre; None: chosen from the frames (the distance whose "
+        "lights explain the colour samples of `radius_frames` frames best, see tasks/light/illum.py light_radius)"))
+    radius_frames: int = Field(default=6, ge=1, description="frames, evenly spread, the lights' distance is chosen on")
     hand_px: float = Field(default=0.0, ge=0, description=(
         "with the pose detector's landmarks: leave a fitted hand out of the colour samples in the frames where it lies "
         "farther than this [px at 1080p] from the detected hand (0: off; see tasks/light/sample.py for what 30 did)"))

@@ -451,6 +451,29 @@ def test_a_moving_light_is_followed():
     assert np.corrcoef(unwrap_azimuth(np.array(est)), unwrap_azimuth(np.array(true)))[0, 1] > 0.9
 
 
+def test_the_lights_distance_is_chosen_from_the_frames():
+    from tasks.light.illum import RadiusParams, light_radius
+
+    direction = np.array([-0.6, -0.7, 0.4]) / np.linalg.norm([-0.6, -0.7, 0.4])
+    params = RadiusParams(radii=(1.0, 1.5, 2.0, 3.0, 5.0))
+    chosen = {}
+    for dist in (1.3, 4.0):  # a light near the sphere and one across the room, in the same direction
+        sc = Scene(frames=2, lights=[PointLight(np.array([0.0, 0.0, 1.0]) + dist * direction, np.array([1.0, 1.0, 1.0]) * 4 * dist ** 2)])
+        smp = [sc.samples(i) for i in range(2)]
+        got = light_radius(smp, sc.bodies, sc.topology, sc.camera, _known_albedo(sc), params)
+        assert got.radii.tolist() == list(params.radii) and got.frames.tolist() == [0, 1]
+        # the chosen distance explains the frames at least as well as every distance tried
+        assert got.residuals.min() == got.residuals[np.argmin(np.abs(np.log(got.radii / got.radius)))]
+        chosen[dist] = got.radius
+    # a small sphere tells distance by little more than its falloff across 0.6 m: the near light comes out
+    # at 1.23 m, the far one at 3.1 (3 and 4 m explain its frames almost equally)
+    assert 1.0 <= chosen[1.3] <= 1.6 and chosen[4.0] >= 3.0, chosen
+    with pytest.raises(InputError, match="as many posed bodies"):
+        light_radius(smp, sc.bodies[:1], sc.topology, sc.camera, _known_albedo(sc), params)
+    with pytest.raises(ValueError, match="increasing"):
+        RadiusParams(radii=(2.0, 1.0))
+
+
 def _lights(frame: int, valid: bool = True, scale: float = 1.0) -> Lights:
     pos = np.array([[3.0, 0, 1], [0, -3.0, 1], [0, 0, 4.0]], np.float32)
     inten = np.array([[scale, scale, scale], [0, 0, 0], [0, 0, 0]], np.float32) if valid else np.zeros((3, 3), np.float32)

@@ -19,7 +19,7 @@ from flows.stages import Context
 from flows.stages.body import floor_of
 from schemas.errors import InputError
 from tasks.light.albedo import Albedo, AlbedoParams, PatchParams, RefineParams, balance_albedo, estimate_albedo, refine_albedo
-from tasks.light.illum import ChooseParams, LightParams, Lights, choose_albedo, light_system, solve_frame_lights
+from tasks.light.illum import ChooseParams, LightParams, Lights, RadiusParams, choose_albedo, light_radius, light_system, solve_frame_lights
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
 from tasks.light.smooth import SmoothParams, smooth_lights
@@ -69,9 +69,9 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     a_samples: dict[int, Out] = {}
     a_systems: dict[int, Out] = {}
     for f in indices:
-        for name, body, smp, sys_ in (("", bodies[f], samples, systems), ("unsteered/", unsteered[f], a_samples, a_systems)):
+        for name, body, smp in (("", bodies[f], samples), ("unsteered/", unsteered[f], a_samples)):
             if name and unsteered[f] == bodies[f]:
-                a_samples[f], a_systems[f] = samples[f], systems[f]
+                a_samples[f] = samples[f]
                 continue
             hands = {"keypoints": kps[f], "parts": topo} if f in kps else {}
             n = ctx.add(Node(f"light/{tag}samples/{name}{f:06d}", sample_colors, STAGE,
@@ -79,14 +79,33 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                                      **hands},
                              params=SampleParams(frame=f, floor=floor, hand_px=ctx.seq.spec.light.hand_px), frame=f))
             smp[f] = Out(n.id)
-            n = ctx.add(Node(f"light/{tag}system/{name}{f:06d}", light_system, STAGE,
-                             inputs={"samples": smp[f], "body": body, "topology": topo, "camera": camera},
-                             params=LightParams(frame=f, floor=floor), frame=f))
-            sys_[f] = Out(n.id)
 
     from tasks.ingest.contact import sample_frames
 
     spec = ctx.seq.spec.light
+    # round 0's albedo, the thesis' statistical one: from the samples alone
+    first = ctx.add(Node(f"light/{tag}albedo/0", estimate_albedo, STAGE,
+                         inputs={"samples": [a_samples[f] for f in indices], "topology": topo, "reference": unsteered[indices[0]]},
+                         params=AlbedoParams()))
+    # how far the lights are: from a spread of frames (the automatic track's, so that a pose edit leaves it)
+    radius: dict[str, Out] = {}
+    if spec.radius is None:
+        scored = sample_frames(indices, spec.radius_frames)
+        n = ctx.add(Node(f"light/{tag}radius", light_radius, STAGE,
+                         inputs={"samples": [a_samples[f] for f in scored], "bodies": [unsteered[f] for f in scored],
+                                 "topology": topo, "camera": camera, "albedo": Out(first.id)},
+                         params=RadiusParams(floor=floor)))
+        radius["radius"] = Out(n.id)
+    lp = {"floor": floor} if spec.radius is None else {"floor": floor, "radius": spec.radius}
+    for f in indices:
+        for name, body, smp, sys_ in (("", bodies[f], samples, systems), ("unsteered/", unsteered[f], a_samples, a_systems)):
+            if name and unsteered[f] == bodies[f]:
+                a_systems[f] = systems[f]
+                continue
+            n = ctx.add(Node(f"light/{tag}system/{name}{f:06d}", light_system, STAGE,
+                             inputs={"samples": smp[f], "body": body, "topology": topo, "camera": camera, **radius},
+                             params=LightParams(frame=f, **lp), frame=f))
+            sys_[f] = Out(n.id)
     # the refinement rounds' frames: a spread of the sequence (the albedo is one for all frames)
     rounds_at = sample_frames(indices, spec.refine_frames) if spec.refine_frames else list(indices)
 
@@ -96,14 +115,11 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         for f in indices if final else rounds_at:
             n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
                              inputs={"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo},
-                             params=LightParams(frame=f, floor=floor), outputs=("lights", "shading"), frame=f))
+                             params=LightParams(frame=f, **lp), outputs=("lights", "shading"), frame=f))
             raw[f] = Out(n.id, "lights")
         return raw
 
-    # round 0: the thesis' statistical albedo; then rounds of alternating least squares
-    first = ctx.add(Node(f"light/{tag}albedo/0", estimate_albedo, STAGE,
-                         inputs={"samples": [a_samples[f] for f in indices], "topology": topo, "reference": unsteered[indices[0]]},
-                         params=AlbedoParams()))
+    # round 0: the statistical albedo; then rounds of alternating least squares
     albedos: list[Out] = [Out(first.id)]
     rounds_raw: list[dict[int, Out]] = [solve("0/", albedos[0])]
     for r in range(1, spec.refine + 1):

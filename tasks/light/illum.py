@@ -6,8 +6,12 @@ each sampled vertex sees past the body: the shadow rays, computed once) and
 refinement, with no ray cast). `estimate_lights` is both in one call.
 
 Candidate lights: L = 400 point lights on a spherical cap about the body's centre, oriented
-toward the camera, placed equidistantly by a golden spiral [SP06] at `radius` (a room-scale
-distance; the thesis gives none). The thesis' cap is a hemisphere; ours reaches 150° from the
+toward the camera, placed equidistantly by a golden spiral [SP06] at `radius`. The thesis gives
+no distance, and it matters: a near light falls off across the body and casts its shadows at
+another angle than a far one in the same direction. `light_radius` chooses it once per
+sequence: the distance whose lights, after a few rounds of the albedo refinement, explain a
+spread of frames best (dynamic_light, true body, key light 2.1 m and fill 3.4 m from the body:
+2.4 m, relit 27.2 -> 27.6 dB against the fixed 3 m). The thesis' cap is a hemisphere; ours reaches 150° from the
 camera direction by default, so that lights behind the actor (which still light its rim)
 are found (see LightParams.cap_deg). Where the world has a floor, candidates below it are
 dropped (no light shines from inside the floor).
@@ -37,7 +41,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 from scipy.optimize import nnls
 
 from schemas.errors import InputError
@@ -252,15 +256,18 @@ def _body_scene(body: PosedSurface, topology: MeshTopology) -> Scene:
 
 @task(version=1, libraries=("embreex",))
 def light_system(samples: ColorSamples, body: PosedSurface, topology: MeshTopology, camera: Camera,
-                 params: LightParams) -> LightSystem:
+                 params: LightParams, radius: LightRadius | None = None) -> LightSystem:
     """The frame's candidate lights, the equidistant subset of its validly sampled vertices
     that the lights are solved on (the rows of Eq. 5.2), and which candidates every sampled
     vertex sees (shadow rays against the body: the body shadows itself, an arm over the torso,
     the far side of a limb; without them lights on the far side of a limb would be credited to
     the near side). A frame with fewer than 8 valid samples gets no rows (its solve is marked
-    invalid)."""
+    invalid). `radius`, where given (the sequence's, from `light_radius`), replaces
+    params.radius."""
     i = params.frame
     _check_inputs(samples, body, topology, i)
+    if radius is not None:
+        params = params.model_copy(update={"radius": float(radius.radius)})
     v = body.vertices.astype(np.float32)
     centre = v.mean(0)
     positions = candidate_lights(centre, camera_centre(camera, i), params)
@@ -323,6 +330,94 @@ def estimate_lights(samples: ColorSamples, albedo: Albedo, body: PosedSurface, t
     """The frame's lights and shading in one call: light_system then solve_frame_lights."""
     system = light_system(samples, body, topology, camera, params)
     return solve_frame_lights(system, samples, albedo, body, topology, params)
+
+
+class RadiusParams(TaskParams):
+    """The candidates' distance from the body, chosen from the data (`light_radius`)."""
+
+    radii: tuple[float, ...] = Field(default=(1.5, 2.0, 2.5, 3.0, 4.0, 5.0), min_length=2, description=(
+        "distances tried [m], increasing; the one whose lights explain the frames' samples best is refined between its "
+        "neighbours by a parabola in log-distance"))
+    floor: bool = Field(default=False, description="as LightParams.floor")
+    rounds: int = Field(default=6, ge=0, le=16, description=(
+        "rounds of the albedo refinement (refine_albedo) on the scored frames at each distance before it is scored: the "
+        "statistical albedo carries the shading of the light it was seen under, and scored with it every sequence "
+        "chose the nearest distance"))
+
+    @field_validator("radii")
+    @classmethod
+    def _increasing(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(r <= 0 for r in v) or any(b <= a for a, b in zip(v, v[1:])):
+            raise ValueError(f"radii must be positive and increasing, got {v}")
+        return v
+
+
+@dataclass(frozen=True)
+class LightRadius:
+    """The distance [m] of the candidate lights from the body's centre, for a whole sequence;
+    radii (R,) float32 [m] the distances tried and residuals (R,) float32 the RMS residual
+    (linear units) of every scored frame's light solve at each, over all their rows; frames
+    (K,) int32 the frames scored."""
+
+    radius: float
+    radii: np.ndarray
+    residuals: np.ndarray
+    frames: np.ndarray
+
+
+def _parabola_min(x: np.ndarray, y: np.ndarray, k: int) -> float:
+    """The vertex of the parabola through (x, y)[k - 1 : k + 2], kept within x[k - 1], x[k + 1];
+    x[k] where k is an end or the three points are not convex."""
+    if k == 0 or k == len(x) - 1:
+        return float(x[k])
+    (x0, x1, x2), (y0, y1, y2) = x[k - 1:k + 2], y[k - 1:k + 2]
+    den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+    a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
+    b = (x2 * x2 * (y0 - y1) + x1 * x1 * (y2 - y0) + x0 * x0 * (y1 - y2)) / den
+    if not a > 0:
+        return float(x1)
+    return float(np.clip(-b / (2 * a), x0, x2))
+
+
+@task(version=1, libraries=("embreex", "scipy"))
+def light_radius(samples: list[ColorSamples], bodies: list[PosedSurface], topology: MeshTopology, camera: Camera,
+                 albedo: Albedo, params: RadiusParams) -> LightRadius:
+    """How far the candidate lights lie from the body: the thesis gives no distance, and it
+    matters (a near light falls off across the body and casts its shadows at another angle
+    than a far one in the same direction). Each distance of params.radii is scored by the
+    RMS residual of the lights solved (light_system, solve_frame_lights) on the given frames
+    (samples and posed bodies (V, 3) [m], pairwise) with `albedo`; the best is refined by a
+    parabola in log-distance through it and its neighbours."""
+    if not samples or len(samples) != len(bodies):
+        raise InputError(f"light_radius: expected as many posed bodies as colour samples (at least one), "
+                         f"got {len(samples)} samples and {len(bodies)} bodies")
+    from tasks.light.albedo import RefineParams, refine_albedo
+
+    radii = np.asarray(params.radii, np.float64)
+    sse = np.zeros(len(radii))
+    rows = 0
+    for k, r in enumerate(radii):
+        lps = [LightParams(frame=s.frame, radius=float(r), floor=params.floor) for s in samples]
+        systems = [light_system(s, b, topology, camera, lp) for s, b, lp in zip(samples, bodies, lps)]
+        current = albedo
+        for round_ in range(params.rounds + 1):
+            solved = [solve_frame_lights(y, s, current, b, topology, lp) for y, s, b, lp in zip(systems, samples, bodies, lps)]
+            if round_ == params.rounds:
+                break
+            current = refine_albedo(samples, [sh for _, sh in solved], current, albedo, topology, bodies[0], RefineParams())
+        for lights, _ in solved:
+            if lights.valid:
+                sse[k] += lights.residual ** 2 * lights.points
+                if k == 0:
+                    rows += lights.points
+    if rows == 0:
+        raise InputError(f"light_radius: frames {[s.frame for s in samples]} have no valid colour samples to score a distance on")
+    rms = np.sqrt(sse / rows)
+    best = int(np.argmin(rms))
+    radius = float(np.exp(_parabola_min(np.log(radii), rms, best)))
+    log.info("light radius %.2f m (residuals %s at %s m)", radius, np.round(rms, 5).tolist(), radii.tolist())
+    return LightRadius(radius=round(radius, 3), radii=radii.astype(np.float32), residuals=rms.astype(np.float32),
+                       frames=np.asarray([s.frame for s in samples], np.int32))
 
 
 def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
