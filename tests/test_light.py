@@ -468,6 +468,10 @@ def test_the_lights_distance_is_chosen_from_the_frames():
     # a small sphere tells distance by little more than its falloff across 0.6 m: the near light comes out
     # at 1.23 m, the far one at 3.1 (3 and 4 m explain its frames almost equally)
     assert 1.0 <= chosen[1.3] <= 1.6 and chosen[4.0] >= 3.0, chosen
+    # frames where the body is not seen keep the default distance
+    blind = [ColorSamples(rgb=x.rgb, valid=np.zeros_like(x.valid), ao=x.ao, cos_view=x.cos_view, frame=x.frame) for x in smp]
+    none = light_radius(blind, sc.bodies, sc.topology, sc.camera, _known_albedo(sc), params)
+    assert none.radius == params.fallback and np.isnan(none.residuals).all()
     with pytest.raises(InputError, match="as many posed bodies"):
         light_radius(smp, sc.bodies[:1], sc.topology, sc.camera, _known_albedo(sc), params)
     with pytest.raises(ValueError, match="increasing"):

@@ -339,6 +339,7 @@ class RadiusParams(TaskParams):
         "distances tried [m], increasing; the one whose lights explain the frames' samples best is refined between its "
         "neighbours by a parabola in log-distance"))
     floor: bool = Field(default=False, description="as LightParams.floor")
+    fallback: float = Field(default=3.0, gt=0, description="the distance [m] where no scored frame has valid samples")
     rounds: int = Field(default=6, ge=0, le=16, description=(
         "rounds of the albedo refinement (refine_albedo) on the scored frames at each distance before it is scored: the "
         "statistical albedo carries the shading of the light it was seen under, and scored with it every sequence "
@@ -356,8 +357,9 @@ class RadiusParams(TaskParams):
 class LightRadius:
     """The distance [m] of the candidate lights from the body's centre, for a whole sequence;
     radii (R,) float32 [m] the distances tried and residuals (R,) float32 the RMS residual
-    (linear units) of every scored frame's light solve at each, over all their rows; frames
-    (K,) int32 the frames scored."""
+    (linear units) of every scored frame's light solve at each, over all their rows (NaN where
+    no frame had samples and the distance is RadiusParams.fallback); frames (K,) int32 the
+    frames scored."""
 
     radius: float
     radii: np.ndarray
@@ -386,14 +388,21 @@ def light_radius(samples: list[ColorSamples], bodies: list[PosedSurface], topolo
     matters (a near light falls off across the body and casts its shadows at another angle
     than a far one in the same direction). Each distance of params.radii is scored by the
     RMS residual of the lights solved (light_system, solve_frame_lights) on the given frames
-    (samples and posed bodies (V, 3) [m], pairwise) with `albedo`; the best is refined by a
-    parabola in log-distance through it and its neighbours."""
+    (samples and posed bodies (V, 3) [m], pairwise) after params.rounds rounds of refining
+    `albedo` (the statistical one) on those frames at that distance; the best is refined by a
+    parabola in log-distance through it and its neighbours. Frames that see no body at all
+    leave the distance at params.fallback."""
     if not samples or len(samples) != len(bodies):
         raise InputError(f"light_radius: expected as many posed bodies as colour samples (at least one), "
                          f"got {len(samples)} samples and {len(bodies)} bodies")
     from tasks.light.albedo import RefineParams, refine_albedo
 
     radii = np.asarray(params.radii, np.float64)
+    frames = np.asarray([s.frame for s in samples], np.int32)
+    if not any(int(s.valid.sum()) >= 8 for s in samples):  # the body is seen in none: their lights are borrowed (tasks/light/smooth.py)
+        log.warning("light_radius: frames %s have no valid colour samples; the lights' distance stays %.1f m", frames.tolist(), params.fallback)
+        return LightRadius(radius=params.fallback, radii=radii.astype(np.float32), residuals=np.full(len(radii), np.nan, np.float32),
+                           frames=frames)
     sse = np.zeros(len(radii))
     rows = 0
     for k, r in enumerate(radii):
@@ -404,20 +413,20 @@ def light_radius(samples: list[ColorSamples], bodies: list[PosedSurface], topolo
             solved = [solve_frame_lights(y, s, current, b, topology, lp) for y, s, b, lp in zip(systems, samples, bodies, lps)]
             if round_ == params.rounds:
                 break
-            current = refine_albedo(samples, [sh for _, sh in solved], current, albedo, topology, bodies[0], RefineParams())
+            try:
+                current = refine_albedo(samples, [sh for _, sh in solved], current, albedo, topology, bodies[0], RefineParams())
+            except InputError:  # no light found on any sample at this distance: score the lights as they are
+                break
         for lights, _ in solved:
             if lights.valid:
                 sse[k] += lights.residual ** 2 * lights.points
                 if k == 0:
                     rows += lights.points
-    if rows == 0:
-        raise InputError(f"light_radius: frames {[s.frame for s in samples]} have no valid colour samples to score a distance on")
-    rms = np.sqrt(sse / rows)
+    rms = np.sqrt(sse / max(rows, 1))
     best = int(np.argmin(rms))
     radius = float(np.exp(_parabola_min(np.log(radii), rms, best)))
     log.info("light radius %.2f m (residuals %s at %s m)", radius, np.round(rms, 5).tolist(), radii.tolist())
-    return LightRadius(radius=round(radius, 3), radii=radii.astype(np.float32), residuals=rms.astype(np.float32),
-                       frames=np.asarray([s.frame for s in samples], np.int32))
+    return LightRadius(radius=round(radius, 3), radii=radii.astype(np.float32), residuals=rms.astype(np.float32), frames=frames)
 
 
 def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
