@@ -593,6 +593,7 @@ def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_on
     for k in ("hue_err", "sat_err", "val_err_scaled", "light_dir_err_deg_median", "relit_psnr_db", "s_per_frame"):
         assert k in m and np.isfinite(m[k]), k
     assert m["geometry_truth"] and m["frames"] == 4 and m["frames_without_samples"] == 0
+    assert 1.5 <= m["lights_radius_m"] <= 5.0 and m["lights_radius_s"] > 0  # chosen within the distances tried
     # a thesis-only run (no refinement) reuses every colour sample and the first albedo
     seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", refine=0)}))
     with Runner(st, scheduler="sync") as r:

@@ -158,7 +158,7 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
                          params=RelightParams(frame=f), frame=f))
         relit[f] = Out(n.id)
     return {"geometry": which, "frames": indices, "samples": samples, "albedo": Out(albedo.id), "rounds": albedos,
-            "rounds_raw": rounds_raw, "rounds_at": rounds_at, "systems": systems, "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
+            "rounds_raw": rounds_raw, "rounds_at": rounds_at, "systems": systems, "radius": radius.get("radius"), "raw": raw, "lights": lights, "relit": relit, "bodies": bodies, "topology": topo}
 
 
 def build(ctx: Context) -> bool:
@@ -308,6 +308,9 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
         "s_per_frame": round(float(np.mean(per_frame)), 4) if len(per_frame) else 0.0,
         "albedo_s": round(sum(ctx.wall_s(o["rounds"])), 3),
     }
+    if o.get("radius") is not None:  # the lights' distance, where the stage chose it
+        out["lights_radius_m"] = round(float(ctx.fields(o["radius"])["radius"]), 3)
+        out["lights_radius_s"] = round(sum(ctx.wall_s([o["radius"]])), 3)
     if synth is None:
         return out
     truth_rgb = ctx.read(synth["clothing"])["albedo"]
