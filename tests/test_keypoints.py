@@ -324,3 +324,25 @@ def test_hand_term_turns_the_wrist_towards_the_detected_hand(rig):
 
     with_hand, without = fitted_bend(seen, 2.0), fitted_bend(seen, 0.0)
     assert with_hand < 5 < 20 < without, (with_hand, without)  # measured 1.4 and 33 degrees
+
+
+def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
+    """E_shape's keypoint term: zero at the true shape, and growing as a longer thigh on a shorter
+    shin moves the knee away from its landmark (a standing silhouette shows how long a leg is,
+    less where its knee bends)."""
+    from tasks.body.fit import EnergyParams, ShapeEnergy, ShapeView, Target
+    from tasks.body.model import Pose
+
+    cam = _camera(480, 360)
+    r = np.zeros((J, 3), np.float32)
+    t = np.zeros(3, np.float32)
+    target = Target(_truth_mask(rig, cam, 0, t, r), cam, 0, 360, _landmarks(rig, cam, 0, t, r), EnergyParams(fit_height=360))
+    names = ("measure-upperleg-height-incr", "measure-lowerleg-height-incr")
+
+    def energy(weight: float, y) -> float:
+        en = ShapeEnergy(body, rig, [ShapeView(0, target, Pose(t, r))], True, 30.0, SHAPE, names, "micro", keypoint_weight=weight)
+        return en(np.asarray(y, np.float64))
+
+    kp = [energy(1.0, (a, -a)) - energy(0.0, (a, -a)) for a in (0.0, 0.5, 1.0)]
+    assert kp[0] < 1.0, kp  # [px²]: the landmarks sit on the true joints
+    assert 20.0 < kp[1] < kp[2], kp

@@ -223,6 +223,15 @@ class ShapeFitParams(TaskParams):
     energy: EnergyParams = EnergyParams()
     rig: RigParams = RigParams()
     alpha: float = Field(default=30.0, ge=0, description="α of Eq. 4.1")
+    keypoint_weight: float = Field(default=0.0, ge=0, description=(
+        "beyond the thesis: weight of E_kp, the detected keypoints against the shaped body's joints at the views' poses, "
+        "in E_shape [px per px², as EnergyParams.keypoint_weight]; 0: off (the default). A silhouette in the reference "
+        "pose shows the outline but less where the knees and shoulders are. At 0.5 the shape is better: on walk the "
+        "T-pose vertex error falls from 21.7 to 9.0 mm and the stature error from +2.9 to +0.75 cm (1: 13.9 mm, "
+        "+1.5 cm), on yoga 13.7 -> 11.4 mm and -0.69 -> -0.48 cm (2: 14.8 mm). But the pose chains on that shape "
+        "came out worse: yoga MPJPE 79 -> 110 mm, PA-MPJPE 44 -> 57 mm, IoU 0.885 -> 0.884; walk PA-MPJPE 58 -> 70 mm. "
+        "The chains move onto another path with any change to the shape or the pose energy (three other changes that "
+        "fit each frame as well or better gave 88-102 mm on yoga), so it stays off until they are steadier"))
     macro: tuple[str, ...] = PHENOTYPES
     macro_evals: int = Field(default=200, ge=10)
     micro: tuple[str, ...] = MICRO_CHANGES
@@ -806,10 +815,11 @@ def _result(en: PoseEnergy, x: np.ndarray, frame: int, evals: int, seconds: floa
 
 # --------------------------------------------------------------------------------------
 # shape
-def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose | list[Pose]) -> np.ndarray:
+def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose | list[Pose], joints: bool = False):
     """(V, 3) float64: anny's vertices for `shape` in `pose` - BodyModel.forward without the
     normals, a third of its time, which the shape fit's hundreds of evaluations skip; (B, V, 3)
-    for a list of B poses, in one batched forward pass."""
+    for a list of B poses, in one batched forward pass. With `joints`, also the major joints'
+    positions, (J, 3) or (B, J, 3) [m]."""
     import roma
     import torch
 
@@ -827,6 +837,9 @@ def shaped_vertices(body: BodyModel, shape: Shape, pose: Pose | list[Pose]) -> n
     with torch.no_grad():
         out = body.model(pose_parameters=deltas, phenotype_kwargs=pheno, local_changes_kwargs=micro)
     v = out["vertices"].to(torch.float64).cpu().numpy()
+    if joints:
+        j = out["bone_poses"][:, body._major_bones, :3, 3].to(torch.float64).cpu().numpy()
+        return (v, j) if isinstance(pose, list) else (v[0], j[0])
     return v if isinstance(pose, list) else v[0]
 
 
@@ -844,9 +857,10 @@ class ShapeEnergy:
     (the thesis: one view, the reference frame)."""
 
     def __init__(self, body: BodyModel, rig: Rig, views: list[ShapeView], floor: bool, alpha: float,
-                 base: Shape, names: tuple[str, ...], kind: str) -> None:
+                 base: Shape, names: tuple[str, ...], kind: str, keypoint_weight: float = 0.0) -> None:
         self.body, self.rig, self.views, self.floor, self.alpha = body, rig, views, floor, alpha
         self.base, self.names, self.kind = base, names, kind
+        self.keypoint_weight = keypoint_weight
         self.evals = 0
 
     def shape(self, y: np.ndarray) -> Shape:
@@ -857,17 +871,22 @@ class ShapeEnergy:
         return Shape(macro=self.base.macro, micro={**self.base.micro, **vals})
 
     def per_view(self, y: np.ndarray) -> list[float]:
-        """E_s + α E_h of each view [px]."""
-        verts = shaped_vertices(self.body, self.shape(y), [v.pose for v in self.views])
+        """E_s + α E_h (+ the keypoint weight times E_kp, where the view has keypoints) of each view [px]."""
+        verts, joints = shaped_vertices(self.body, self.shape(y), [v.pose for v in self.views], joints=True)
         out = []
-        for v, view in zip(verts, self.views):
+        for v, jt, view in zip(verts, joints, self.views):
             if self.floor:
-                v[:, 2] -= v[:, 2].min()
+                dz = v[:, 2].min()
+                v[:, 2] -= dz
+                jt[:, 2] -= dz
             proxy = v[self.rig.proxy_index]
             if self.rig.proxy_inflate:  # as the rig's proxy: out along the posed normals
                 proxy = proxy + self.rig.proxy_inflate * surface_normals(proxy, self.rig.proxy_faces)
             sil = view.target.silhouette(proxy, self.rig.proxy_faces)
-            out.append(float(mismatch(sil, view.target.mask)) + self.alpha * height_mismatch(sil, view.target.extent))
+            e = float(mismatch(sil, view.target.mask)) + self.alpha * height_mismatch(sil, view.target.extent)
+            if self.keypoint_weight > 0 and view.target.keypoints is not None:
+                e += self.keypoint_weight * view.target.keypoints.reprojection(view.target.view.project(jt)[0])
+            out.append(e)
         return out
 
     def __call__(self, y: np.ndarray) -> float:
@@ -912,14 +931,14 @@ def estimate_shape(init: PoseFit, mask: np.ndarray, camera: Camera, body: BodyMo
     def stage(kind: str, names: tuple[str, ...], budget: int, start: float) -> None:
         nonlocal shape, evals
         base = shape
-        en = ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, base, names, kind)
+        en = ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, base, names, kind, params.keypoint_weight)
         y0 = np.asarray([base.macro.get(k, 0.5) if kind == "macro" else base.micro.get(k, 0.0) for k in names])
         y = _nelder_mead(en, y0, np.full(len(names), start), maxfev=budget)
         shape = en.shape(y)
         evals += en.evals
 
     def e_shape() -> float:
-        return ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, shape, (), "macro")(np.zeros(0))
+        return ShapeEnergy(body, rig, views, params.energy.floor, params.alpha, shape, (), "macro", params.keypoint_weight)(np.zeros(0))
 
     def refine() -> None:
         nonlocal rig, views, evals
