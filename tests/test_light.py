@@ -616,6 +616,15 @@ def test_light_stage_on_the_true_body_runs_past_a_blocked_body_and_recomputes_on
     assert sorted(int(n.rsplit("/", 1)[1]) for n in ctx3.graph.nodes if n.startswith("light/raw/") and n.count("/") == 2) == frames
     assert not any("/samples/" in n or n.endswith("albedo/0") for n in ctx3.result.ran)
     assert all(ctx3.result.digests[ctx3.outputs["light"]["lights"][f].node] for f in frames)
+    # a distance fixed in the spec: nothing chooses it, and the candidates stand at it
+    from tasks.light.illum import LightSystem
+
+    seq = dataclasses.replace(base, spec=base.spec.model_copy(update={"light": LightSpec(geometry="truth", radius=2.5, refine=0)}))
+    with Runner(st, scheduler="sync") as r:
+        ctx4, _ = augment(seq, st, r, out_dir=None)
+    assert "light/radius" not in ctx4.graph.nodes and ctx4.outputs["light"]["radius"] is None
+    system = ctx4.read(ctx4.outputs["light"]["systems"][frames[0]], LightSystem)
+    assert np.allclose(np.linalg.norm(system.positions - system.centre, axis=1), 2.5, atol=1e-3)
 
 
 def test_the_round_whose_lights_fit_best_is_kept(scene, samples):
