@@ -134,6 +134,10 @@ class BodySpec(_Model):
         "also fit each frame's body keypoints, found by a learned 2D/3D pose detector (BlazePose): they tell a limb "
         "in front from one behind and the body's front from its back, which a silhouette cannot; false: silhouettes "
         "alone, as the thesis"))
+    shape_keypoints: float = Field(default=0.0, ge=0, description=(
+        "weight of the detected keypoints in the shape fit (tasks/body/fit.py ShapeFitParams.keypoint_weight; 0: off, "
+        "silhouettes alone): at 0.5 walk's shape is much nearer the truth (T-pose error 21.7 -> 9.0 mm), but on yoga "
+        "and walk the pose chains on it came out worse, so it is off by default"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

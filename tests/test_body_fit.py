@@ -604,14 +604,14 @@ def test_bvh_round_trip_and_gltf(rig):
 
 
 # -- the body stage in the flow ---------------------------------------------------------
-def _seq(tmp_path, edits: str):
+def _seq(tmp_path, edits: str, body: str = "{micro: false}"):
     from flows import sequences
 
     d = tmp_path / "sequences"
     d.mkdir(exist_ok=True)
     (d / "b.yaml").write_text(
         "name: b\nsource: {kind: synthetic, recipe: yoga, params: {frames: 6, fps: 1.0, width: 256, height: 144, spp: 1, "
-        "truth_keyframes: 6}}\nbody: {micro: false}\n")
+        f"truth_keyframes: 6}}}}\nbody: {body}\n")
     (d / "b.edits.yaml").write_text(edits)
     return sequences.load("b", d)
 
@@ -643,6 +643,10 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     assert {"joint_angle_deg.root", "joint_angle_deg.lowerleg01.L", "shape.height"} <= set(m)
     assert m["keypoints"] and 0 <= m["keypoints.frames_found"] <= 6
     assert all(isinstance(v, (int, float)) for v in m.values())  # `eval --json` is one flat object of numbers
+    # the keypoints' weight in the shape fit comes from the spec (off by default); setting it re-fits the shape
+    ctxk, statuses = plan(_seq(tmp_path, anchors, body="{micro: false, shape_keypoints: 0.5}"), store)
+    assert nodes["body/shape"].params.keypoint_weight == 0.0 and ctxk.graph.nodes["body/shape"].params.keypoint_weight == 0.5
+    assert "body/shape" in {s.id for s in statuses if s.state != "cached"}
     # a per-joint edit at frame 1 touches only the chain 0 -> 1, 2 (`status` says so before running)
     edited = anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}}\n"
     _, statuses = plan(_seq(tmp_path, edited), store)

@@ -178,6 +178,7 @@ def build(ctx: Context) -> bool:
             more["track_keypoints"] = [kps[f] for f in track]
     shape = ctx.add(Node("body/shape", estimate_shape, STAGE, inputs={"init": inits[ref.frame], "mask": masks[ref.frame], "camera": camera, **kp(ref.frame), **more},
                          params=ShapeFitParams(frame=ref.frame, energy=energy, track=tuple(track), views=tuple(views),
+                                               keypoint_weight=spec.shape_keypoints if spec.keypoints else 0.0,
                                                **({} if spec.micro else {"micro_evals": 0})),
                          resources={"body": BODY}))
     rig = ctx.add(Node("body/rig", make_rig, STAGE, inputs={"fit": Out(shape.id)}, params=RigParams(), resources={"body": BODY}))
