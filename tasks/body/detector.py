@@ -69,11 +69,15 @@ class PoseDetector:
                                       min_detection_confidence=config.min_detection_confidence)
             self._pose.process(np.zeros((64, 64, 3), np.uint8))  # the first frame starts TFLite's delegate
 
-    def detect(self, rgb: np.ndarray, frame: int) -> Keypoints:
-        h, w = rgb.shape[:2]
+    def _process(self, rgb: np.ndarray):
+        """MediaPipe's result for one (H, W, 3) uint8 RGB image, one call at a time."""
         with self._lock, warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*GetPrototype", category=UserWarning)
-            res = self._pose.process(np.ascontiguousarray(rgb))
+            return self._pose.process(np.ascontiguousarray(rgb))
+
+    def detect(self, rgb: np.ndarray, frame: int) -> Keypoints:
+        h, w = rgb.shape[:2]
+        res = self._process(rgb)
         if res.pose_landmarks is None or res.pose_world_landmarks is None:
             return Keypoints.none(frame, w, h)
         lm = res.pose_landmarks.landmark
@@ -85,15 +89,12 @@ class PoseDetector:
             found=True, frame=frame, width=w, height=h,
         )
 
-
     def person(self, rgb: np.ndarray) -> np.ndarray:
         """(H, W) float32 in [0, 1]: the probability that each pixel of `rgb` (H, W, 3) uint8 is
         the person's (all 0 where no person was found). Needs `segmentation` in the config."""
         if not self.config.segmentation:
             raise InputError("this detector was started without segmentation (DetectorConfig(segmentation=True))")
-        with self._lock, warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*GetPrototype", category=UserWarning)
-            res = self._pose.process(np.ascontiguousarray(rgb))
+        res = self._process(rgb)
         m = res.segmentation_mask
         if m is None or res.pose_landmarks is None:
             return np.zeros(rgb.shape[:2], np.float32)

@@ -48,7 +48,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.camera import Camera
-from tasks.light.albedo import Albedo
+from tasks.light.albedo import Albedo, RefineParams, refine_albedo
 from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, camera_centre, check_surface
 from tasks.render.embree import EPS, Mesh, Scene
 
@@ -395,8 +395,6 @@ def light_radius(samples: list[ColorSamples], bodies: list[PosedSurface], topolo
     if not samples or len(samples) != len(bodies):
         raise InputError(f"light_radius: expected as many posed bodies as colour samples (at least one), "
                          f"got {len(samples)} samples and {len(bodies)} bodies")
-    from tasks.light.albedo import RefineParams, refine_albedo
-
     radii = np.asarray(params.radii, np.float64)
     frames = np.asarray([s.frame for s in samples], np.int32)
     if not any(int(s.valid.sum()) >= 8 for s in samples):  # the body is seen in none: their lights are borrowed (tasks/light/smooth.py)
