@@ -138,6 +138,10 @@ class BodySpec(_Model):
         "weight of the detected keypoints in the shape fit (tasks/body/fit.py ShapeFitParams.keypoint_weight; 0: off, "
         "silhouettes alone): at 0.5 walk's shape is much nearer the truth (T-pose error 21.7 -> 9.0 mm), but on yoga "
         "and walk the pose chains on it came out worse, so it is off by default"))
+    return_pass: bool = Field(default=True, description=(
+        "after a chain has tracked its frames away from its initial pose, walk them again from its far end back, each "
+        "frame started from the better of its outward fit and its neighbour's return (tasks/body/fit.py return_pose; "
+        "a second fit per frame); false: one pass, as the thesis"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

@@ -511,6 +511,36 @@ def test_pose_fit_recovers_a_perturbed_pose(rig, method):
     assert np.array_equal(again.rotvecs, fit.rotvecs) and again.energy == fit.energy
 
 
+def test_the_return_pass_starts_from_the_better_fit(rig):
+    """return_pose starts from whichever of the neighbour's return and the outward fit the
+    frame's energy prefers, never ends above it, and counts both fits' time and evaluations."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, return_pose
+
+    cam = _camera(640, 480)
+    r_true = np.zeros((J, 3), np.float32)
+    r_true[INDEX["upperarm01.L"]] = (0, -0.5, 0)
+    mask = _truth_mask(rig, cam, 1, np.zeros(3), r_true)
+    r_wrong = r_true.copy()
+    r_wrong[INDEX["upperarm01.L"]] = (0, 0.7, 0)  # the arm lowered across the body instead
+    r_near = r_true.copy()
+    r_near[INDEX["lowerarm01.L"]] = (0, -0.1, 0)
+
+    def fit_of(r, frame, seconds=0.0, evals=0):
+        return PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r, frame=frame, energy=0, e_s=0, e_t=0, e_i=0,
+                       iou=0.0, evaluations=evals, seconds=seconds)
+
+    params = PoseFitParams(frame=1, energy=EnergyParams(fit_height=240), block_evals=8, sweeps=1)
+    for prev, forward, better in ((fit_of(r_wrong, 2), fit_of(r_near, 1, 2.0, 100), "forward"),
+                                  (fit_of(r_near, 2), fit_of(r_wrong, 1, 2.0, 100), "prev")):
+        en, x_prev = _frame_energy(rig, mask, cam, prev, params, None, None)
+        x_out = en.space.from_pose(forward.root_translation, forward.rotvecs)
+        e_start = min(en(x_prev), en(x_out))
+        assert (en(x_out) < en(x_prev)) == (better == "forward")
+        got = return_pose(rig, mask, cam, prev, forward, params)
+        assert got.energy <= e_start + 1e-6 and got.iou > 0.9
+        assert got.evaluations > 100 and got.seconds >= 2.0
+
+
 def test_a_guide_keyframe_pins_its_joint(rig):
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
 
@@ -637,6 +667,11 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     nodes = ctx.graph.nodes
     assert nodes["body/pose/000003"].inputs["prev"].node == "body/pose/000004"
     assert nodes["body/pose/000001"].inputs["prev"].node == "body/pose/000000"
+    # and walk back from their far ends: frame 1 again, from frame 2's fit and its own outward one
+    ret = nodes["body/return/000001"]
+    assert ret.inputs["prev"].node == "body/pose/000002" and ret.inputs["forward"].node == "body/pose/000001"
+    assert o["fits"][1].node == "body/return/000001" and o["fits"][2].node == "body/pose/000002"
+    assert not [n for n in nodes if n.startswith("body/return/") and n != "body/return/000001"]  # 4 -> 3, 4 -> 5: one step each
     assert m["frames"] == 6 and m["initial_pose_edits"] == 2 and m["pose_edits"] == 0
     assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
     assert 0 < m["mpjpe_mm"] < 400 and m["pa_mpjpe_mm"] <= m["mpjpe_mm"] + 1e-6
@@ -659,6 +694,7 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     ctx2, _, m2 = _run(_seq(tmp_path, edited), store)
     o2 = ctx2.outputs["body"]
     assert o2["fits"][1].node == "body/refit/000001" and o2["fits"][3].node == "body/pose/000003"
+    assert ctx2.graph.nodes["body/refit/000001"].inputs["track"].node == "body/return/000001"
     assert np.allclose(ctx2.read(o2["fits"][1]).get("rotvecs")[INDEX["head"]], (0.2, 0, 0), atol=1e-5)
     assert o2["unsteered"][1].node == "body/mesh/unsteered/000001" and o2["unsteered"][0] == o2["bodies"][0]
     # the albedo rounds read the unsteered bodies' samples; the edited frames' own lights the refitted ones'
@@ -801,6 +837,7 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     assert nodes["body/initial/000000"].task is truth_initial_pose
     assert nodes["body/initial/000000"].inputs["pose"].node == "synth/body/000000"
     assert nodes["body/pose/000001"].params.method == "nelder-mead"
+    assert nodes["body/return/000001"].params.method == "nelder-mead"  # the return pass fits as the way out did
     # keypoints on by default: one detector node per frame feeding that frame's fit; off, none
     assert nodes["body/pose/000002"].inputs["keypoints"].node == "body/keypoints/000002"
     assert nodes["body/keypoints/000002"].inputs["frame"].node == ctx.outputs["ingest"]["frames"][2].node
@@ -808,6 +845,11 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     ctx, _ = plan(sequences.load("u", d), store)
     assert not [n for n in ctx.graph.nodes if n.startswith("body/keypoints")]
     assert "keypoints" not in ctx.graph.nodes["body/pose/000002"].inputs
+    # the thesis' single pass: no return
+    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("keypoints: false", "keypoints: false, return_pass: false"))
+    ctx, _ = plan(sequences.load("u", d), store)
+    assert not [n for n in ctx.graph.nodes if n.startswith("body/return")]
+    assert ctx.outputs["body"]["fits"][1].node == "body/pose/000001"
 
 
 def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body):

@@ -1,6 +1,7 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
-chains from every initial pose, forward and backward -> the frames near a per-joint keyframe
-refitted towards it (tasks/body/retouch.py)."""
+chains from every initial pose, forward and backward, each walked again from its far end back
+(`return_pose`, BodySpec.return_pass) -> the frames near a per-joint keyframe refitted
+towards it (tasks/body/retouch.py)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from tasks.body.fit import (
     ReferencePoseParams,
     TruthPoseParams,
     reference_pose,
+    return_pose,
     truth_initial_pose,
 )
 from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
@@ -217,6 +219,20 @@ def build(ctx: Context) -> bool:
             fits[f] = prev = tracked[f] = Out(node.id)
             if f in carried:  # the tracking goes on from the corrected pose
                 fits[f] = prev = refit(f, tracked[f], tracked[f], f)
+        if spec.return_pass:
+            # the way back, from the chain's far end towards its initial pose; a carried keyframe
+            # ends a stretch, and the stretch before it starts from its outward fit, so that the
+            # frames before an edit do not depend on it
+            back: Out | None = None
+            for f in reversed(chain[1:]):
+                if back is not None and f not in carried:
+                    node = ctx.add(Node(
+                        f"body/return/{f:06d}", return_pose, STAGE,
+                        inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": back, "forward": tracked[f], **kp(f)},
+                        params=PoseFitParams(frame=f, energy=energy, method=method), frame=f,
+                    ))
+                    fits[f] = tracked[f] = Out(node.id)
+                back = tracked[f]
     for f, g in sorted(steers.items()):  # every keyframe's frames are tracked by now
         if f not in carried:
             fits[f] = refit(f, tracked[f], tracked[g], g)
