@@ -708,6 +708,10 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     _, statuses = plan(_seq(tmp_path, anchors + "  - {frame: 1, joints: {head: [0.2, 0.0, 0.0]}, carry: true}\n"), store)
     stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
     assert "body/pose/000002" in stale and "body/pose/000001" not in stale
+    # a carried keyframe ends the way back: the frames before it return from its outward fit, not from the edit
+    _, statuses = plan(_seq(tmp_path, anchors + "  - {frame: 2, joints: {head: [0.2, 0.0, 0.0]}, carry: true}\n"), store)
+    stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
+    assert "body/refit/000002" in stale and not stale & {"body/return/000001", "body/pose/000002"}
     assert m2["pose_edits"] == 1
     # `status` flags diverged fits (here: all, with the threshold raised above any IoU)
     import flows.stages.body as stage
