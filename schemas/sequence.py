@@ -140,8 +140,8 @@ class BodySpec(_Model):
         "and walk the pose chains on it came out worse, so it is off by default"))
     return_pass: bool = Field(default=True, description=(
         "after a chain has tracked its frames away from its initial pose, walk them again from its far end back, each "
-        "frame started from the better of its outward fit and its neighbour's return (tasks/body/fit.py return_pose; "
-        "a second fit per frame); false: one pass, as the thesis"))
+        "frame fitted from both its outward fit and its neighbour's return, the lower energy kept (tasks/body/fit.py "
+        "return_pose; two more fits per frame); false: one pass, as the thesis"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

@@ -511,9 +511,9 @@ def test_pose_fit_recovers_a_perturbed_pose(rig, method):
     assert np.array_equal(again.rotvecs, fit.rotvecs) and again.energy == fit.energy
 
 
-def test_the_return_pass_starts_from_the_better_fit(rig):
-    """return_pose starts from whichever of the neighbour's return and the outward fit the
-    frame's energy prefers, never ends above it, and counts both fits' time and evaluations."""
+def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
+    """return_pose fits from both the neighbour's return and the outward fit, never ends above
+    the better of the two under the frame's energy, and counts every fit's time and evaluations."""
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, return_pose
 
     cam = _camera(640, 480)
