@@ -142,6 +142,10 @@ class BodySpec(_Model):
         "after a chain has tracked its frames away from its initial pose, walk them again from its far end back, each "
         "frame fitted from both its outward fit and its neighbour's return, the lower energy kept (tasks/body/fit.py "
         "return_pose; two more fits per frame); false: one pass, as the thesis"))
+    smooth_s: float = Field(default=0.12, ge=0, description=(
+        "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/fit.py "
+        "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "
+        "takes a jump for an explosion; 0, or under two frames: off"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

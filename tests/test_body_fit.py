@@ -541,6 +541,36 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
         assert got.evaluations > 100 and got.seconds >= 2.0
 
 
+def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):
+    """smooth_pose: a window of one pose gives it back; a step is spread by the weights; a
+    window of the wrong length or with another frame in the middle is refused."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, SmoothPoseParams, smooth_pose
+
+    cam = _camera(640, 480)
+    r0 = np.zeros((J, 3), np.float32)
+    r1 = r0.copy()
+    r1[INDEX["upperarm01.L"]] = (0, -0.9, 0)
+    mask = _truth_mask(rig, cam, 2, np.zeros(3), r0)
+
+    def fit_of(r, frame):
+        return PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r, frame=frame, energy=0, e_s=0, e_t=0, e_i=0,
+                       iou=0.0, evaluations=10, seconds=1.0)
+
+    params = SmoothPoseParams(fit=PoseFitParams(frame=2, energy=EnergyParams(fit_height=240)))
+    still = smooth_pose(rig, mask, cam, [fit_of(r0, f) for f in range(5)], params)
+    assert np.allclose(still.rotvecs, r0, atol=1e-6) and still.iou > 0.95 and still.e_t == 0
+    assert still.evaluations == 10 and still.seconds >= 1.0
+    step = smooth_pose(rig, mask, cam, [fit_of(r0, 0), fit_of(r0, 1), fit_of(r0, 2), fit_of(r1, 3), fit_of(r1, 4)], params)
+    assert np.allclose(step.rotvecs[INDEX["upperarm01.L"]], (0, -0.9 * 3 / 9, 0), atol=1e-5)  # (2 + 1) of 9 weights on the step
+    assert step.e_t > 0  # the smoothing moved it off the centre fit
+    with pytest.raises(InputError, match="4 fits in the window, expected 5"):
+        smooth_pose(rig, mask, cam, [fit_of(r0, f) for f in range(4)], params)
+    with pytest.raises(InputError, match="middle fit is frame 3, expected frame 2"):
+        smooth_pose(rig, mask, cam, [fit_of(r0, f) for f in range(1, 6)], params)
+    with pytest.raises(ValueError, match="odd count"):
+        SmoothPoseParams(fit=PoseFitParams(frame=2), weights=(1.0, 1.0))
+
+
 def test_a_guide_keyframe_pins_its_joint(rig):
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
 
@@ -671,6 +701,7 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     ret = nodes["body/return/000001"]
     assert ret.inputs["prev"].node == "body/pose/000002" and ret.inputs["forward"].node == "body/pose/000001"
     assert o["fits"][1].node == "body/return/000001" and o["fits"][2].node == "body/pose/000002"
+    assert not [n for n in nodes if n.startswith("body/smooth/")]  # at 1 fps 0.12 s is under two frames: no filter
     assert not [n for n in nodes if n.startswith("body/return/") and n != "body/return/000001"]  # 4 -> 3, 4 -> 5: one step each
     assert m["frames"] == 6 and m["initial_pose_edits"] == 2 and m["pose_edits"] == 0
     assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
@@ -853,6 +884,15 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("keypoints: false", "keypoints: false, return_pass: false"))
     ctx, _ = plan(sequences.load("u", d), store)
     assert not [n for n in ctx.graph.nodes if n.startswith("body/return")]
+    assert ctx.outputs["body"]["fits"][1].node == "body/smooth/000001"
+    # at 25 fps the track is filtered over 0.12 s (weights 1, 2, 3, 2, 1), the window clipped at the ends
+    sm = ctx.graph.nodes["body/smooth/000001"]
+    assert sm.params.weights == (1, 2, 3, 2, 1) and [w.node for w in sm.inputs["window"]] == [
+        "body/pose/000000", "body/pose/000000", "body/pose/000001", "body/pose/000002", "body/pose/000002"]
+    assert "body/smooth/000000" not in ctx.graph.nodes  # the initial pose is kept
+    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("return_pass: false", "return_pass: false, smooth_s: 0"))
+    ctx, _ = plan(sequences.load("u", d), store)
+    assert not [n for n in ctx.graph.nodes if n.startswith("body/smooth")]
     assert ctx.outputs["body"]["fits"][1].node == "body/pose/000001"
 
 

@@ -1,7 +1,8 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
 chains from every initial pose, forward and backward, each walked again from its far end back
-(`return_pose`, BodySpec.return_pass) -> the frames near a per-joint keyframe refitted
-towards it (tasks/body/retouch.py)."""
+(`return_pose`, BodySpec.return_pass) -> the track filtered over time (`smooth_pose`,
+BodySpec.smooth) -> the frames near a per-joint keyframe refitted towards it
+(tasks/body/retouch.py)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ from tasks.body.fit import (
     TruthPoseParams,
     reference_pose,
     return_pose,
+    smooth_pose,
+    SmoothPoseParams,
     truth_initial_pose,
 )
 from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
@@ -233,6 +236,22 @@ def build(ctx: Context) -> bool:
                     ))
                     fits[f] = tracked[f] = Out(node.id)
                 back = tracked[f]
+    reach = int(round(spec.smooth_s * float(ing.get("fps") or 25.0)))  # the triangle's half-width [frames]
+    if reach >= 2:  # the automatic track filtered over time; initial poses and carried keyframes kept
+        weights = tuple(float(reach - abs(k)) for k in range(1 - reach, reach))
+        h = reach - 1
+        base = dict(fits)
+        keep = {a.frame for a in anchors} | carried
+        for i, f in enumerate(indices):
+            if f in keep:
+                continue
+            window = [base[indices[min(max(i + k, 0), len(indices) - 1)]] for k in range(-h, h + 1)]
+            node = ctx.add(Node(
+                f"body/smooth/{f:06d}", smooth_pose, STAGE,
+                inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "window": window, **kp(f)},
+                params=SmoothPoseParams(fit=PoseFitParams(frame=f, energy=energy, method=method), weights=weights), frame=f,
+            ))
+            fits[f] = tracked[f] = Out(node.id)
     for f, g in sorted(steers.items()):  # every keyframe's frames are tracked by now
         if f not in carried:
             fits[f] = refit(f, tracked[f], tracked[g], g)
