@@ -1,7 +1,7 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
 chains from every initial pose, forward and backward, each walked again from its far end back
 (`return_pose`, BodySpec.return_pass) -> the track filtered over time (`smooth_pose`,
-BodySpec.smooth) -> the frames near a per-joint keyframe refitted towards it
+BodySpec.smooth_s) -> the frames near a per-joint keyframe refitted towards it
 (tasks/body/retouch.py)."""
 
 from __future__ import annotations

@@ -8,6 +8,9 @@
   between the stages.
 - `fit_pose`: per frame E_pose = E_s + β E_t + γ E_i (Eq. 4.4-4.6) from the neighbouring
   frame's pose (§4.3), the joints a keyframe edit pins guided towards it (§4.4).
+- `return_pose` (beyond the thesis): a chain walked again from its far end back, each frame
+  fitted from both its outward fit and its neighbour's return; `smooth_pose`: the track
+  filtered over time, against the jumps where the return switched to a better fit.
 
 Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box, the bounding
 box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
