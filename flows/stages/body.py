@@ -174,7 +174,8 @@ def build(ctx: Context) -> bool:
                                 params=InitialPoseParams(frame=a.frame, energy=energy), resources={"body": BODY}, frame=a.frame))
         inits[a.frame] = Out(node.id)
     spec = seq.spec.body
-    track, views = shape_frames(indices, ref.frame, float(ing.get("fps") or 25.0), spec.shape_views, spec.shape_view_gap_s,
+    fps = float(ing.get("fps") or 25.0)
+    track, views = shape_frames(indices, ref.frame, fps, spec.shape_views, spec.shape_view_gap_s,
                                 spec.shape_track_s)
     more: dict[str, Any] = {}
     if track:
@@ -195,7 +196,7 @@ def build(ctx: Context) -> bool:
                             inputs={"rig": Out(rig.id), "mask": masks[a.frame], "camera": camera, "prev": inits[a.frame], **kp(a.frame)},
                             edits={"guide": a}, params=PoseFitParams(frame=a.frame, energy=energy, method=method, guide_frame=a.frame), frame=a.frame))
         fits[a.frame] = Out(node.id)
-    span = int(spec.guide_span_s * float(ing.get("fps") or 25.0) + 0.5)  # [frames]
+    span = int(spec.guide_span_s * fps + 0.5)  # [frames]
     carried = {f for f, e in guides.items() if e.carry}
 
     def refit(f: int, track: Out, keyed: Out, g: int) -> Out:
@@ -236,7 +237,7 @@ def build(ctx: Context) -> bool:
                     ))
                     fits[f] = tracked[f] = Out(node.id)
                 back = tracked[f]
-    reach = int(round(spec.smooth_s * float(ing.get("fps") or 25.0)))  # the triangle's half-width [frames]
+    reach = int(round(spec.smooth_s * fps))  # the triangle's half-width [frames]
     if reach >= 2:  # the automatic track filtered over time; initial poses and carried keyframes kept
         weights = tuple(float(reach - abs(k)) for k in range(1 - reach, reach))
         h = reach - 1
