@@ -146,6 +146,9 @@ class BodySpec(_Model):
         "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/fit.py "
         "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "
         "takes a jump for an explosion; 0, or under two frames: off"))
+    smooth_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
+        "the most silhouette IoU the filter may cost a frame; where the filtered pose costs more it moves only part "
+        "of the way (a walk's legs swing through the silhouette faster than the filter's window); 1: the plain filter"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

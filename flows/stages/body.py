@@ -250,7 +250,8 @@ def build(ctx: Context) -> bool:
             node = ctx.add(Node(
                 f"body/smooth/{f:06d}", smooth_pose, STAGE,
                 inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "window": window, **kp(f)},
-                params=SmoothPoseParams(fit=PoseFitParams(frame=f, energy=energy, method=method), weights=weights), frame=f,
+                params=SmoothPoseParams(fit=PoseFitParams(frame=f, energy=energy, method=method), weights=weights,
+                                        max_iou_loss=spec.smooth_iou_loss), frame=f,
             ))
             fits[f] = tracked[f] = Out(node.id)
     for f, g in sorted(steers.items()):  # every keyframe's frames are tracked by now

@@ -1098,6 +1098,9 @@ class SmoothPoseParams(TaskParams):
     fit: PoseFitParams
     weights: tuple[float, ...] = Field(default=(1.0, 2.0, 3.0, 2.0, 1.0), min_length=1, description=(
         "weights of the frames around this one, an odd count, this frame in the middle"))
+    max_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
+        "the most silhouette IoU (at the fitting resolution) the filter may cost this frame; where the weighted "
+        "mean costs more, the pose moves 3/4, 1/2 or 1/4 of the way to it, or keeps its fit; 1: the mean always"))
 
     @model_validator(mode="after")
     def _odd(self) -> "SmoothPoseParams":
@@ -1106,7 +1109,7 @@ class SmoothPoseParams(TaskParams):
         return self
 
 
-@task(version=1)
+@task(version=2)
 def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit], params: SmoothPoseParams,
                 keypoints: Keypoints | None = None) -> PoseFit:
     """This frame's pose as the weighted mean of the pose parameters over `window`, the fits of
@@ -1121,6 +1124,12 @@ def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit
     (it was 34 cm), the median frame's fastest joint 42 -> 23 mm (the truth: 20 mm), MPJPE
     70.4 -> 68.7 mm, PA-MPJPE 38.2 -> 37.2 mm, silhouette IoU 0.903 -> 0.901.
 
+    Where the mean would cost the frame more than `params.max_iou_loss` of its silhouette IoU,
+    the pose moves only part of the way towards it: a walk's legs swing through a silhouette
+    in a few frames, and the mean of a stride's frames fits none of them (walk, offline: IoU
+    0.900 unfiltered, 0.877 with the plain mean, min 0.69, 6 frames under 0.8; with the guard
+    at 0.01: 0.896, min 0.83, none under 0.8; yoga: 0.901 -> 0.903).
+
     The result's energy is this frame's E_pose with the centre fit as the smoothing reference
     (E_t then measures how far the smoothing moved it); `evaluations` and `seconds` add to the
     centre fit's. mask: (H, W) bool."""
@@ -1133,7 +1142,15 @@ def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit
     en, _ = _frame_energy(rig, mask, camera, centre, params.fit, None, keypoints)
     w = np.asarray(params.weights, np.float64)
     xs = np.stack([en.space.from_pose(f.root_translation, f.rotvecs) for f in window])
-    x = (w[:, None] * xs).sum(axis=0) / w.sum()
+    xc = xs[len(window) // 2]
+    mean = (w[:, None] * xs).sum(axis=0) / w.sum()
+    floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
+    x = xc
+    for part in (1.0, 0.75, 0.5, 0.25):
+        xp = xc + part * (mean - xc)
+        if params.max_iou_loss >= 1 or iou(en.terms(xp)[-1], en.target.mask) >= floor:
+            x = xp
+            break
     r = _result(en, x, params.fit.frame, en.evals, time.perf_counter() - t0)
     return replace(r, evaluations=centre.evaluations, seconds=round(r.seconds + centre.seconds, 3))
 
