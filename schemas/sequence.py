@@ -140,10 +140,10 @@ class BodySpec(_Model):
         "and walk the pose chains on it came out worse, so it is off by default"))
     return_pass: bool = Field(default=True, description=(
         "after a chain has tracked its frames away from its initial pose, walk them again from its far end back, each "
-        "frame fitted from both its outward fit and its neighbour's return, the lower energy kept (tasks/body/fit.py "
-        "return_pose; two more fits per frame); false: one pass, as the thesis"))
+        "frame fitted from both its outward fit and its neighbour's return, the lower energy kept (tasks/body/track.py; "
+        "two more fits per frame, one of them beside the way out); false: one pass, as the thesis"))
     smooth_s: float = Field(default=0.12, ge=0, description=(
-        "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/fit.py "
+        "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/track.py "
         "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "
         "takes a jump for an explosion; 0, or under two frames: off"))
     smooth_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(

@@ -512,9 +512,11 @@ def test_pose_fit_recovers_a_perturbed_pose(rig, method):
 
 
 def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
-    """return_pose fits from both the neighbour's return and the outward fit, never ends above
-    the better of the two under the frame's energy, and counts every fit's time and evaluations."""
-    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, return_pose
+    """The return pass optimises a frame from the neighbour's return (fit_pose) and from its own
+    outward fit (refine_outward) under the same energy; return_pose keeps the lower, never above
+    the better start, and counts every fit's time and evaluations."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, fit_pose
+    from tasks.body.track import ReturnParams, refine_outward, return_pose
 
     cam = _camera(640, 480)
     r_true = np.zeros((J, 3), np.float32)
@@ -530,22 +532,31 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
                        iou=0.0, evaluations=evals, seconds=seconds)
 
     params = PoseFitParams(frame=1, energy=EnergyParams(fit_height=240), block_evals=8, sweeps=1)
-    for prev, forward, better in ((fit_of(r_wrong, 2), fit_of(r_near, 1, 2.0, 100), "forward"),
+    for prev, outward, better in ((fit_of(r_wrong, 2), fit_of(r_near, 1, 2.0, 100), "outward"),
                                   (fit_of(r_near, 2), fit_of(r_wrong, 1, 2.0, 100), "prev")):
         en, x_prev = _frame_energy(rig, mask, cam, prev, params, None, None)
-        x_out = en.space.from_pose(forward.root_translation, forward.rotvecs)
+        x_out = en.space.from_pose(outward.root_translation, outward.rotvecs)
         e_start = min(en(x_prev), en(x_out))
-        assert (en(x_out) < en(x_prev)) == (better == "forward")
-        got = return_pose(rig, mask, cam, prev, forward, params)
-        assert got.energy <= e_start + 1e-6 and got.iou > 0.9
-        assert got.evaluations > 100 and got.seconds >= 2.0
+        assert (en(x_out) < en(x_prev)) == (better == "outward")
+        first = fit_pose(rig, mask, cam, prev, params)
+        second = refine_outward(rig, mask, cam, prev, outward, params)
+        assert second.energy <= en(x_out) + 1e-6 and second.evaluations > 100 and second.seconds >= 2.0
+        got = return_pose(first, second, ReturnParams(frame=1))
+        assert got.energy == min(first.energy, second.energy) <= e_start + 1e-6 and got.iou > 0.9
+        assert got.evaluations == first.evaluations + second.evaluations and got.seconds >= 2.0
+    assert return_pose(first, first, ReturnParams(frame=1)).energy == first.energy  # a tie keeps the first
+    with pytest.raises(InputError, match="outward candidate is the fit of frame 2, expected frame 1"):
+        return_pose(first, fit_of(r_near, 2), ReturnParams(frame=1))
+    with pytest.raises(InputError, match="start is the fit of frame 2, expected frame 1"):
+        refine_outward(rig, mask, cam, prev, fit_of(r_near, 2), params)
 
 
 def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):
     """smooth_pose: a window of one pose gives it back; a step is spread by the weights, as far
     as the frame's silhouette allows (max_iou_loss); a window of the wrong length or with
     another frame in the middle is refused."""
-    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, SmoothPoseParams, smooth_pose
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams
+    from tasks.body.track import SmoothPoseParams, smooth_pose
 
     cam = _camera(640, 480)
     r0 = np.zeros((J, 3), np.float32)
@@ -707,12 +718,14 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     nodes = ctx.graph.nodes
     assert nodes["body/pose/000003"].inputs["prev"].node == "body/pose/000004"
     assert nodes["body/pose/000001"].inputs["prev"].node == "body/pose/000000"
-    # and walk back from their far ends: frame 1 again, from frame 2's fit and its own outward one
-    ret = nodes["body/return/000001"]
-    assert ret.inputs["prev"].node == "body/pose/000002" and ret.inputs["forward"].node == "body/pose/000001"
+    # and walk back from their far ends: frame 1 again, from frame 2's fit and from its own outward one
+    # (two nodes, which two workers run side by side), the lower energy kept
+    ret, a, b = (nodes[f"body/return/{k}000001"] for k in ("", "neighbour/", "outward/"))
+    assert ret.inputs["neighbour"].node == a.id and ret.inputs["outward"].node == b.id
+    assert a.inputs["prev"].node == b.inputs["prev"].node == "body/pose/000002" and b.inputs["start"].node == "body/pose/000001"
     assert o["fits"][1].node == "body/return/000001" and o["fits"][2].node == "body/pose/000002"
     assert not [n for n in nodes if n.startswith("body/smooth/")]  # at 1 fps 0.12 s is under two frames: no filter
-    assert not [n for n in nodes if n.startswith("body/return/") and n != "body/return/000001"]  # 4 -> 3, 4 -> 5: one step each
+    assert not [n for n in nodes if n.startswith("body/return/") and not n.endswith("/000001")]  # 4 -> 3, 4 -> 5: one step each
     assert m["frames"] == 6 and m["initial_pose_edits"] == 2 and m["pose_edits"] == 0
     assert m["iou_gt_mean"] > 0.7 and abs(m["stature_error_cm"]) < 10 and m["tpose_vertex_mm"] < 60
     assert 0 < m["mpjpe_mm"] < 400 and m["pa_mpjpe_mm"] <= m["mpjpe_mm"] + 1e-6
@@ -752,7 +765,7 @@ def test_body_stage_chains_edits_and_eval(tmp_path, store, monkeypatch):
     # a carried keyframe ends the way back: the frames before it return from its outward fit, not from the edit
     _, statuses = plan(_seq(tmp_path, anchors + "  - {frame: 2, joints: {head: [0.2, 0.0, 0.0]}, carry: true}\n"), store)
     stale = {s.id for s in statuses if s.stage == "body" and s.state != "cached"}
-    assert "body/refit/000002" in stale and not stale & {"body/return/000001", "body/pose/000002"}
+    assert "body/refit/000002" in stale and not stale & {"body/return/000001", "body/return/outward/000001", "body/pose/000002"}
     assert m2["pose_edits"] == 1
     # `status` flags diverged fits (here: all, with the threshold raised above any IoU)
     import flows.stages.body as stage
@@ -882,7 +895,7 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     assert nodes["body/initial/000000"].task is truth_initial_pose
     assert nodes["body/initial/000000"].inputs["pose"].node == "synth/body/000000"
     assert nodes["body/pose/000001"].params.method == "nelder-mead"
-    assert nodes["body/return/000001"].params.method == "nelder-mead"  # the return pass fits as the way out did
+    assert {nodes[f"body/return/{k}/000001"].params.method for k in ("neighbour", "outward")} == {"nelder-mead"}  # the return pass fits as the way out did
     # keypoints on by default: one detector node per frame feeding that frame's fit; off, none
     assert nodes["body/pose/000002"].inputs["keypoints"].node == "body/keypoints/000002"
     assert nodes["body/keypoints/000002"].inputs["frame"].node == ctx.outputs["ingest"]["frames"][2].node

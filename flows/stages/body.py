@@ -1,6 +1,6 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
 chains from every initial pose, forward and backward, each walked again from its far end back
-(`return_pose`, BodySpec.return_pass) -> the track filtered over time (`smooth_pose`,
+(tasks/body/track.py, BodySpec.return_pass) -> the track filtered over time (`smooth_pose`,
 BodySpec.smooth_s) -> the frames near a per-joint keyframe refitted towards it
 (tasks/body/retouch.py)."""
 
@@ -37,15 +37,13 @@ from tasks.body.fit import (
     ReferencePoseParams,
     TruthPoseParams,
     reference_pose,
-    return_pose,
-    smooth_pose,
-    SmoothPoseParams,
     truth_initial_pose,
 )
 from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
 from tasks.body.keypoints import Keypoints
 from tasks.body.retouch import POLISH, RefitParams, refit_pose
 from tasks.body.rig import Rig, RigParams
+from tasks.body.track import ReturnParams, SmoothPoseParams, refine_outward, return_pose, smooth_pose
 from tasks.camera import Camera
 
 STAGE = "body"
@@ -226,15 +224,18 @@ def build(ctx: Context) -> bool:
         if spec.return_pass:
             # the way back, from the chain's far end towards its initial pose; a carried keyframe
             # ends a stretch, and the stretch before it starts from its outward fit, so that the
-            # frames before an edit do not depend on it
+            # frames before an edit do not depend on it. Each frame's two optimisations, from the
+            # neighbour's return and from its own outward fit, are two nodes, side by side
             back: Out | None = None
             for f in reversed(chain[1:]):
                 if back is not None and f not in carried:
-                    node = ctx.add(Node(
-                        f"body/return/{f:06d}", return_pose, STAGE,
-                        inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": back, "forward": tracked[f], **kp(f)},
-                        params=PoseFitParams(frame=f, energy=energy, method=method), frame=f,
-                    ))
+                    common = {"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": back, **kp(f)}
+                    fp = PoseFitParams(frame=f, energy=energy, method=method)
+                    first = ctx.add(Node(f"body/return/neighbour/{f:06d}", fit_pose, STAGE, inputs=common, params=fp, frame=f))
+                    second = ctx.add(Node(f"body/return/outward/{f:06d}", refine_outward, STAGE,
+                                          inputs={**common, "start": tracked[f]}, params=fp, frame=f))
+                    node = ctx.add(Node(f"body/return/{f:06d}", return_pose, STAGE,
+                                        inputs={"neighbour": Out(first.id), "outward": Out(second.id)}, params=ReturnParams(frame=f), frame=f))
                     fits[f] = tracked[f] = Out(node.id)
                 back = tracked[f]
     reach = int(round(spec.smooth_s * fps))  # the triangle's half-width [frames]

@@ -8,9 +8,9 @@
   between the stages.
 - `fit_pose`: per frame E_pose = E_s + β E_t + γ E_i (Eq. 4.4-4.6) from the neighbouring
   frame's pose (§4.3), the joints a keyframe edit pins guided towards it (§4.4).
-- `return_pose` (beyond the thesis): a chain walked again from its far end back, each frame
-  fitted from both its outward fit and its neighbour's return; `smooth_pose`: the track
-  filtered over time, against the jumps where the return switched to a better fit.
+
+The passes over a whole track beyond the thesis (the return pass, the temporal filter) are in
+tasks/body/track.py.
 
 Beyond the thesis, each with its weight in EnergyParams (0 turns it off): E_box, the bounding
 box of the silhouette; E_reach, an arm behind the chest; and, where the frame has keypoints
@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
@@ -1060,99 +1060,6 @@ def fit_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, params: 
     en, x0 = _frame_energy(rig, mask, camera, prev, params, guide, keypoints)
     x = optimise_pose(en, x0, params)
     return _result(en, x, params.frame, en.evals, time.perf_counter() - t0)
-
-
-@task(version=1)
-def return_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, forward: PoseFit, params: PoseFitParams,
-                keypoints: Keypoints | None = None) -> PoseFit:
-    """The pose of frame `params.frame` on the chain's way back (beyond the thesis): a chain,
-    having tracked its frames away from its initial pose (`fit_pose`), walks them again from
-    its far end towards the initial pose. `prev` is the return's fit of the neighbouring frame
-    one step further from the initial pose (the smoothing reference and E_contact's anchor, as
-    in `fit_pose`); `forward`, this frame's fit on the way out. The optimiser runs from both
-    and keeps the lower energy, so the return never ends above where the way out did (under
-    this frame's energy), and a frame where the way out had slipped into a wrong minimum (the
-    body turned 30 deg with the legs making up for it) is reached from the other side.
-
-    On yoga (299 frames, one initial pose at frame 0), against the way out alone: silhouette
-    IoU 0.885 -> 0.903, MPJPE 79.4 -> 70.5 mm, PA-MPJPE 44.2 -> 38.2 mm; starting only from
-    the better of the two (one optimisation instead of two): 0.897, 77.8 mm, 41.3 mm.
-    `seconds` and `evaluations` of the result count every fit of the frame. mask: (H, W) bool."""
-    t0 = time.perf_counter()
-    en, x_prev = _frame_energy(rig, mask, camera, prev, params, None, keypoints)
-    x_out = en.space.from_pose(forward.root_translation, forward.rotvecs)
-    best = None
-    for x0 in (x_prev, x_out) if not np.allclose(x_prev, x_out, atol=1e-6) else (x_prev,):
-        x = optimise_pose(en, x0, params)
-        e = en(x)
-        if best is None or e < best[0]:
-            best = (e, x)
-    r = _result(en, best[1], params.frame, en.evals, time.perf_counter() - t0)
-    return replace(r, evaluations=r.evaluations + forward.evaluations, seconds=round(r.seconds + forward.seconds, 3))
-
-
-class SmoothPoseParams(TaskParams):
-    """Temporal smoothing of the automatic track: `fit` as the frames' fits were made (its
-    energy scores the smoothed pose), `weights` over the window's frames, centre in the middle."""
-
-    fit: PoseFitParams
-    weights: tuple[float, ...] = Field(default=(1.0, 2.0, 3.0, 2.0, 1.0), min_length=1, description=(
-        "weights of the frames around this one, an odd count, this frame in the middle"))
-    max_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
-        "the most silhouette IoU (at the fitting resolution) the filter may cost this frame; where the weighted "
-        "mean costs more, the pose moves 3/4, 1/2 or 1/4 of the way to it, or keeps its fit; 1: the mean always"))
-
-    @model_validator(mode="after")
-    def _odd(self) -> "SmoothPoseParams":
-        if len(self.weights) % 2 == 0 or min(self.weights) < 0 or sum(self.weights) <= 0:
-            raise ValueError(f"smoothing weights must be an odd count of non-negative numbers with a positive sum, got {self.weights}")
-        return self
-
-
-@task(version=2)
-def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit], params: SmoothPoseParams,
-                keypoints: Keypoints | None = None) -> PoseFit:
-    """This frame's pose as the weighted mean of the pose parameters over `window`, the fits of
-    the frames around it in order (as many as params.weights, this frame's in the middle; at
-    the sequence's ends the end frame's fit repeated), stood on the floor as the fit stands
-    its poses (beyond the thesis).
-
-    Why: the return pass corrects the way out where it had slipped into a wrong minimum, and
-    the frame where it switches jumps (yoga: a shin by 34 cm, the neck by 30 cm in 1/25 s, where
-    the true body moves at most 9 cm), which the garment, dragged along, takes as an explosion.
-    With (1, 2, 3, 2, 1) over yoga's return-pass fits: no joint moves over 15 cm between frames
-    (it was 34 cm), the median frame's fastest joint 42 -> 23 mm (the truth: 20 mm), MPJPE
-    70.4 -> 68.7 mm, PA-MPJPE 38.2 -> 37.2 mm, silhouette IoU 0.903 -> 0.901.
-
-    Where the mean would cost the frame more than `params.max_iou_loss` of its silhouette IoU,
-    the pose moves only part of the way towards it: a walk's legs swing through a silhouette
-    in a few frames, and the mean of a stride's frames fits none of them (walk, offline: IoU
-    0.900 unfiltered, 0.877 with the plain mean, min 0.69, 6 frames under 0.8; with the guard
-    at 0.01: 0.896, min 0.83, none under 0.8; yoga: 0.901 -> 0.903).
-
-    The result's energy is this frame's E_pose with the centre fit as the smoothing reference
-    (E_t then measures how far the smoothing moved it); `evaluations` and `seconds` add to the
-    centre fit's. mask: (H, W) bool."""
-    t0 = time.perf_counter()
-    if len(window) != len(params.weights):
-        raise InputError(f"smooth_pose: {len(window)} fits in the window, expected {len(params.weights)} (one per weight)")
-    centre = window[len(window) // 2]
-    if centre.frame != params.fit.frame:
-        raise InputError(f"smooth_pose: the window's middle fit is frame {centre.frame}, expected frame {params.fit.frame}")
-    en, _ = _frame_energy(rig, mask, camera, centre, params.fit, None, keypoints)
-    w = np.asarray(params.weights, np.float64)
-    xs = np.stack([en.space.from_pose(f.root_translation, f.rotvecs) for f in window])
-    xc = xs[len(window) // 2]
-    mean = (w[:, None] * xs).sum(axis=0) / w.sum()
-    floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
-    x = xc
-    for part in (1.0, 0.75, 0.5, 0.25):
-        xp = xc + part * (mean - xc)
-        if params.max_iou_loss >= 1 or iou(en.terms(xp)[-1], en.target.mask) >= floor:
-            x = xp
-            break
-    r = _result(en, x, params.fit.frame, en.evals, time.perf_counter() - t0)
-    return replace(r, evaluations=centre.evaluations, seconds=round(r.seconds + centre.seconds, 3))
 
 
 class ReferencePoseParams(TaskParams):

@@ -1,0 +1,143 @@
+"""Passes over a whole pose track, beyond the thesis (whose chains walk each frame once).
+
+- The return pass: a chain, having tracked its frames away from its initial pose
+  (`fit_pose`, tasks/body/fit.py), walks them again from its far end back. Each frame is
+  optimised twice under the same energy, E_pose with the return's fit of the neighbouring
+  frame one step further out as the smoothing reference: from that neighbour's pose
+  (`fit_pose` again) and from the frame's own outward fit (`refine_outward`); `return_pose`
+  keeps the lower energy. A frame where the way out slipped into a wrong minimum (the body
+  turned 30 deg with the legs making up for it) is so reached from the other side. The two
+  optimisations are two nodes, which two workers run side by side.
+- `smooth_pose`: the track filtered over time, against the jumps where the return switched
+  to a better fit, as far as each frame's silhouette allows.
+
+Units and energies as in tasks/body/fit.py.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from schemas.errors import InputError
+from schemas.params import TaskParams
+from schemas.task import task
+from tasks.body.fit import PoseFit, PoseFitParams, _frame_energy, _result, optimise_pose
+from tasks.body.keypoints import Keypoints
+from tasks.body.rig import Rig
+from tasks.body.silhouette import iou
+from tasks.camera import Camera
+
+
+@task(version=1)
+def refine_outward(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, start: PoseFit, params: PoseFitParams,
+                   keypoints: Keypoints | None = None) -> PoseFit:
+    """Frame `params.frame` optimised from `start`, its fit on the way out, under the energy
+    `fit_pose` gives it from `prev` (the return's fit of the neighbouring frame: the smoothing
+    reference and E_contact's anchor): the return pass's second start. `seconds` and
+    `evaluations` count `start`'s fit and this one. mask: (H, W) bool."""
+    if start.frame != params.frame:
+        raise InputError(f"refine_outward: the start is the fit of frame {start.frame}, expected frame {params.frame}")
+    t0 = time.perf_counter()
+    en, _ = _frame_energy(rig, mask, camera, prev, params, None, keypoints)
+    x = optimise_pose(en, en.space.from_pose(start.root_translation, start.rotvecs), params)
+    r = _result(en, x, params.frame, en.evals, time.perf_counter() - t0)
+    return replace(r, evaluations=r.evaluations + start.evaluations, seconds=round(r.seconds + start.seconds, 3))
+
+
+class ReturnParams(TaskParams):
+    frame: int = Field(ge=0)
+
+
+@task(version=1)
+def return_pose(neighbour: PoseFit, outward: PoseFit, params: ReturnParams) -> PoseFit:
+    """Frame `params.frame`'s fit on the return pass: of its two optimisations under the same
+    energy, `neighbour` (`fit_pose` from the return's fit of the neighbouring frame) and
+    `outward` (`refine_outward` from its own fit on the way out), the lower energy, the
+    first on a tie. So the return never ends above where the way out did, under this frame's
+    energy.
+
+    On yoga (299 frames, one initial pose at frame 0), against the way out alone: silhouette
+    IoU 0.885 -> 0.903, MPJPE 79.4 -> 70.5 mm, PA-MPJPE 44.2 -> 38.2 mm; optimising only from
+    the better of the two starts: 0.897, 77.8 mm, 41.3 mm; taking the outward fit optimised
+    under its own way's energy (the outward neighbour as the reference, which would not wait
+    for the return) as the second candidate: 0.886, 72.4 mm, 45.8 mm. `seconds` and
+    `evaluations` of the result count every fit of the frame."""
+    for name, fit in (("neighbour", neighbour), ("outward", outward)):
+        if fit.frame != params.frame:
+            raise InputError(f"return_pose: the {name} candidate is the fit of frame {fit.frame}, expected frame {params.frame}")
+    best = outward if outward.energy < neighbour.energy else neighbour
+    return replace(best, evaluations=neighbour.evaluations + outward.evaluations,
+                   seconds=round(neighbour.seconds + outward.seconds, 3))
+
+
+class SmoothPoseParams(TaskParams):
+    """Temporal smoothing of the automatic track: `fit` as the frames' fits were made (its
+    energy scores the smoothed pose), `weights` over the window's frames, centre in the middle."""
+
+    fit: PoseFitParams
+    weights: tuple[float, ...] = Field(default=(1.0, 2.0, 3.0, 2.0, 1.0), min_length=1, description=(
+        "weights of the frames around this one, an odd count, this frame in the middle"))
+    max_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
+        "the most silhouette IoU (at the fitting resolution) the filter may cost this frame; where the weighted "
+        "mean costs more, the pose moves 3/4, 1/2 or 1/4 of the way to it, or keeps its fit; 1: the mean always"))
+
+    @model_validator(mode="after")
+    def _odd(self) -> "SmoothPoseParams":
+        if len(self.weights) % 2 == 0 or min(self.weights) < 0 or sum(self.weights) <= 0:
+            raise ValueError(f"smoothing weights must be an odd count of non-negative numbers with a positive sum, got {self.weights}")
+        return self
+
+
+@task(version=2)
+def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit], params: SmoothPoseParams,
+                keypoints: Keypoints | None = None) -> PoseFit:
+    """This frame's pose as the weighted mean of the pose parameters over `window`, the fits of
+    the frames around it in order (as many as params.weights, this frame's in the middle; at
+    the sequence's ends the end frame's fit repeated), stood on the floor as the fit stands
+    its poses (beyond the thesis).
+
+    Why: the return pass corrects the way out where it had slipped into a wrong minimum, and
+    the frame where it switches jumps (yoga: a shin by 34 cm, the neck by 30 cm in 1/25 s, where
+    the true body moves at most 9 cm), which the garment, dragged along, takes as an explosion.
+    With (1, 2, 3, 2, 1) over yoga's return-pass fits: no joint moves over 15 cm between frames
+    (it was 34 cm), the median frame's fastest joint 42 -> 23 mm (the truth: 20 mm), MPJPE
+    70.4 -> 68.7 mm, PA-MPJPE 38.2 -> 37.2 mm, silhouette IoU 0.903 -> 0.901.
+
+    Where the mean would cost the frame more than `params.max_iou_loss` of its silhouette IoU,
+    the pose moves only part of the way towards it: a walk's legs swing through a silhouette
+    in a few frames, and the mean of a stride's frames fits none of them. Silhouette IoU with
+    the plain mean and with the allowance at 0.01 (frames under 0.8): walk 0.878 (6) -> 0.897
+    (0; unfiltered 0.901), taiji 0.872 (21) -> 0.881 (3), yoga 0.903 (1) -> 0.904 (0), MPJPE
+    68.6 -> 68.9 mm; on yoga 3 frames keep a joint jump over 15 cm (none with the plain mean,
+    14 unfiltered).
+
+    The result's energy is this frame's E_pose with the centre fit as the smoothing reference
+    (E_t then measures how far the smoothing moved it); `evaluations` and `seconds` add to the
+    centre fit's. mask: (H, W) bool."""
+    t0 = time.perf_counter()
+    if len(window) != len(params.weights):
+        raise InputError(f"smooth_pose: {len(window)} fits in the window, expected {len(params.weights)} (one per weight)")
+    centre = window[len(window) // 2]
+    if centre.frame != params.fit.frame:
+        raise InputError(f"smooth_pose: the window's middle fit is frame {centre.frame}, expected frame {params.fit.frame}")
+    en, _ = _frame_energy(rig, mask, camera, centre, params.fit, None, keypoints)
+    w = np.asarray(params.weights, np.float64)
+    xs = np.stack([en.space.from_pose(f.root_translation, f.rotvecs) for f in window])
+    xc = xs[len(window) // 2]
+    mean = (w[:, None] * xs).sum(axis=0) / w.sum()
+    floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
+    x = xc
+    for part in (1.0, 0.75, 0.5, 0.25):
+        xp = xc + part * (mean - xc)
+        if params.max_iou_loss >= 1 or iou(en.terms(xp)[-1], en.target.mask) >= floor:
+            x = xp
+            break
+    r = _result(en, x, params.fit.frame, en.evals, time.perf_counter() - t0)
+    return replace(r, evaluations=centre.evaluations, seconds=round(r.seconds + centre.seconds, 3))
+
+
+__all__ = ["ReturnParams", "SmoothPoseParams", "refine_outward", "return_pose", "smooth_pose"]
