@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -177,14 +177,44 @@ class DaskExecutor:
         self._ac = as_completed()
         self._ids: dict[str, str] = {}
         self._n = 0
+        self._load: Counter[str] = Counter()  # nodes in flight on each worker, as placed here
+        self._on: dict[str, str] = {}  # future key -> the worker it was placed on
+        self._pool: tuple[float, list[str]] = (-1e9, [])
+
+    def _workers(self) -> list[str]:
+        """The cluster's worker addresses, asked again at most every 5 s (workers may join or leave)."""
+        t, pool = self._pool
+        if time.monotonic() - t > 5.0:
+            pool = sorted(self.client.scheduler_info().get("workers", {}))
+            self._pool = (time.monotonic(), pool)
+        return pool
+
+    def place(self, near: str | None) -> str | None:
+        """The worker for a node: `near`, the one holding its first input in memory, while no
+        worker has fewer of this runner's nodes in flight, otherwise the least loaded. dask
+        itself sends a node with a worker restriction to that worker whenever it is running
+        (`allow_other_workers` only helps when it is gone), so a restriction to a busy worker
+        serialised independent nodes: the return pass's two optimisations of a frame, both
+        placed with the rig, ran one after the other on one of two workers."""
+        pool = self._workers()
+        if not pool:
+            return near
+        least = min(pool, key=lambda w: (self._load[w], w))
+        if near in pool and self._load[near] <= self._load[least]:
+            return near
+        return least
 
     def submit(self, node_id: str, payload: dict[str, Any], priority: int, near: str | None = None) -> None:
         key = f"{node_id}-{payload['key'][:16]}"
-        # `near`: the worker that produced this node's first input keeps it in memory, so
-        # prefer it (loosely: any worker may take the node when that one is busy).
-        where = {"workers": [near], "allow_other_workers": True} if near else {}
+        # placed with its first input where that worker is not busier than another (`place`);
+        # any worker may still take the node when that one is gone
+        on = self.place(near)
+        where = {"workers": [on], "allow_other_workers": True} if on else {}
         fut = self.client.submit(_execute_here, self.store_url, payload, key=key, pure=False, priority=priority, **where)
         self._ids[fut.key] = node_id
+        if on:
+            self._load[on] += 1
+            self._on[fut.key] = on
         self._ac.add(fut)
         self._n += 1
 
@@ -195,6 +225,9 @@ class DaskExecutor:
         fut = next(self._ac)
         self._n -= 1
         node_id = self._ids.pop(fut.key)
+        on = self._on.pop(fut.key, None)
+        if on is not None:
+            self._load[on] -= 1
         try:
             if fut.cancelled():
                 return node_id, None, Cancelled(node_id)

@@ -279,3 +279,25 @@ def test_per_frame_values_are_remembered_under_the_digests_they_read(tmp_path):
     assert all(list(v) == ["f", "sq"] for v in first.values())  # keys sorted, as a remembered value comes back
     assert run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2]  # all remembered
     assert run({0: "a" * 64, 1: "d" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2, 1]  # frame 1's input changed
+
+
+def test_a_node_goes_with_its_input_unless_that_worker_is_busier():
+    """DaskExecutor.place: a node goes to the worker that holds its first input while no other
+    worker has fewer of the runner's nodes in flight; otherwise to the least loaded (dask sends
+    a node restricted to a running worker there however busy it is, which serialised a frame's
+    two independent return-pass fits on one of two workers)."""
+    from collections import Counter
+
+    from flows.run import DaskExecutor
+
+    ex = DaskExecutor.__new__(DaskExecutor)
+    ex._load, pool = Counter(), ["tcp://a", "tcp://b"]
+    ex._workers = lambda: pool
+    assert ex.place("tcp://b") == "tcp://b"  # both idle: with its input
+    ex._load["tcp://b"] += 1
+    assert ex.place("tcp://b") == "tcp://a"  # its input's worker is busy, the other idle
+    ex._load["tcp://a"] += 1
+    assert ex.place("tcp://b") == "tcp://b"  # as busy as each other: with its input again
+    assert ex.place(None) == "tcp://a" and ex.place("tcp://gone") == "tcp://a"  # no input held, or its worker left: the least loaded
+    pool = []
+    assert ex.place("tcp://b") == "tcp://b" and ex.place(None) is None  # no worker known yet: as dask decides
