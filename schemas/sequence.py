@@ -146,9 +146,11 @@ class BodySpec(_Model):
         "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/track.py "
         "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "
         "takes a jump for an explosion; 0, or under two frames: off"))
-    smooth_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
-        "the most silhouette IoU the filter may cost a frame; where the filtered pose costs more it moves only part "
-        "of the way (a walk's legs swing through the silhouette faster than the filter's window); 1: the plain filter"))
+    smooth_iou_loss: float = Field(default=1.0, ge=0, le=1, description=(
+        "the most silhouette IoU the filter may cost a frame away from jumps (a joint moving over 15 cm between "
+        "frames, which are filtered whole); where the filtered pose costs more it moves only part of the way. 1 (the "
+        "default): the plain filter. 0.01 fits walk's swinging legs better (IoU 0.878 -> 0.897) but leaves the garment "
+        "jumps to take for explosions (yoga's T-shirt: one explosion, one frame flagged; tasks/body/track.py)"))
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

@@ -553,8 +553,8 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
 
 def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):
     """smooth_pose: a window of one pose gives it back; a step is spread by the weights, as far
-    as the frame's silhouette allows (max_iou_loss); a window of the wrong length or with
-    another frame in the middle is refused."""
+    as the frame's silhouette allows (max_iou_loss) unless it is a jump (jump_m); a window of
+    the wrong length or with another frame in the middle is refused."""
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams
     from tasks.body.track import SmoothPoseParams, smooth_pose
 
@@ -573,16 +573,21 @@ def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):
     assert np.allclose(still.rotvecs, r0, atol=1e-6) and still.iou > 0.95 and still.e_t == 0
     assert still.evaluations == 10 and still.seconds >= 1.0
     stepped = [fit_of(r0, 0), fit_of(r0, 1), fit_of(r0, 2), fit_of(r1, 3), fit_of(r1, 4)]
-    plain = params.model_copy(update={"max_iou_loss": 1.0})
-    step = smooth_pose(rig, mask, cam, stepped, plain)
+    step = smooth_pose(rig, mask, cam, stepped, params)  # the default: the plain mean
     assert np.allclose(step.rotvecs[INDEX["upperarm01.L"]], (0, -0.9 * 3 / 9, 0), atol=1e-5)  # (2 + 1) of 9 weights on the step
     assert step.e_t > 0  # the smoothing moved it off the centre fit
     assert step.iou < still.iou - 0.01  # ... and off the silhouette, which the centre fit matched
-    guarded = smooth_pose(rig, mask, cam, stepped, params)  # the default: at most 0.01 of IoU
+    # with an allowance of 0.01 of IoU: the arm swings its hand ~0.5 m between frames 2 and 3,
+    # a jump (over jump_m), spread whole
+    jumped = smooth_pose(rig, mask, cam, stepped, params.model_copy(update={"max_iou_loss": 0.01}))
+    assert np.allclose(jumped.rotvecs, step.rotvecs, atol=1e-6)
+    # as a motion (jump_m above it), the mean may cost the frame at most 0.01 of its IoU
+    guarded = smooth_pose(rig, mask, cam, stepped, params.model_copy(update={"jump_m": 10.0, "max_iou_loss": 0.01}))
     moved = guarded.rotvecs[INDEX["upperarm01.L"], 1] / (-0.9 * 3 / 9)
     assert guarded.iou >= still.iou - 0.01 - 1e-3 and any(abs(moved - p) < 1e-4 for p in (0.0, 0.25, 0.5, 0.75))
     # a centre fit off its silhouette between neighbours on it: the mean helps, all of it is taken
-    off = smooth_pose(rig, mask, cam, [fit_of(r0, 0), fit_of(r0, 1), fit_of(r1, 2), fit_of(r0, 3), fit_of(r0, 4)], params)
+    off = smooth_pose(rig, mask, cam, [fit_of(r0, 0), fit_of(r0, 1), fit_of(r1, 2), fit_of(r0, 3), fit_of(r0, 4)],
+                      params.model_copy(update={"jump_m": 10.0, "max_iou_loss": 0.01}))
     assert np.allclose(off.rotvecs[INDEX["upperarm01.L"]], (0, -0.9 * 3 / 9, 0), atol=1e-5)
     with pytest.raises(InputError, match="4 fits in the window, expected 5"):
         smooth_pose(rig, mask, cam, [fit_of(r0, f) for f in range(4)], params)

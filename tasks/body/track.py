@@ -81,9 +81,14 @@ class SmoothPoseParams(TaskParams):
     fit: PoseFitParams
     weights: tuple[float, ...] = Field(default=(1.0, 2.0, 3.0, 2.0, 1.0), min_length=1, description=(
         "weights of the frames around this one, an odd count, this frame in the middle"))
-    max_iou_loss: float = Field(default=0.01, ge=0, le=1, description=(
-        "the most silhouette IoU (at the fitting resolution) the filter may cost this frame; where the weighted "
-        "mean costs more, the pose moves 3/4, 1/2 or 1/4 of the way to it, or keeps its fit; 1: the mean always"))
+    max_iou_loss: float = Field(default=1.0, ge=0, le=1, description=(
+        "the most silhouette IoU (at the fitting resolution) the filter may cost this frame away from jumps; where "
+        "the weighted mean costs more, the pose moves 3/4, 1/2 or 1/4 of the way to it, or keeps its fit; 1 (the "
+        "default): the mean always"))
+    jump_m: float = Field(default=0.15, gt=0, description=(
+        "[m] where the window's fits move a joint further than this from one frame to the next (a jump: the true "
+        "yoga body moves at most 9 cm, a walk's feet up to 16 cm), the frame takes the whole mean, whatever it costs "
+        "the silhouette: spreading jumps is what the filter is for"))
 
     @model_validator(mode="after")
     def _odd(self) -> "SmoothPoseParams":
@@ -107,13 +112,17 @@ def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit
     (it was 34 cm), the median frame's fastest joint 42 -> 23 mm (the truth: 20 mm), MPJPE
     70.4 -> 68.7 mm, PA-MPJPE 38.2 -> 37.2 mm, silhouette IoU 0.903 -> 0.901.
 
-    Where the mean would cost the frame more than `params.max_iou_loss` of its silhouette IoU,
+    Away from jumps (no joint moving more than `params.jump_m` between the window's frames),
+    where the mean would cost the frame more than `params.max_iou_loss` of its silhouette IoU,
     the pose moves only part of the way towards it: a walk's legs swing through a silhouette
-    in a few frames, and the mean of a stride's frames fits none of them. Silhouette IoU with
-    the plain mean and with the allowance at 0.01 (frames under 0.8): walk 0.878 (6) -> 0.897
-    (0; unfiltered 0.901), taiji 0.872 (21) -> 0.881 (3), yoga 0.903 (1) -> 0.904 (0), MPJPE
-    68.6 -> 68.9 mm; on yoga 3 frames keep a joint jump over 15 cm (none with the plain mean,
-    14 unfiltered).
+    in a few frames, and the mean of a stride's frames fits none of them. Guarding every frame
+    so at 0.01 (frames under IoU 0.8 in brackets): walk 0.878 (6) -> 0.897 (0; unfiltered
+    0.901), taiji 0.872 (21) -> 0.881 (3), yoga 0.903 (1) -> 0.904 (0); but on yoga 3 frames
+    kept a joint jump over 15 cm (none with the plain mean, 14 unfiltered), and the T-shirt
+    dragged along had 2 explosions and 4 flagged frames (none with the plain mean). With jumps
+    filtered whole (`jump_m`), yoga 0.903 (1), and the T-shirt still one explosion and one
+    flagged frame; walk, offline, 0.885 (5). So the plain mean is the default, and the
+    allowance a choice for a track that no garment follows.
 
     The result's energy is this frame's E_pose with the centre fit as the smoothing reference
     (E_t then measures how far the smoothing moved it); `evaluations` and `seconds` add to the
@@ -129,13 +138,17 @@ def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit
     xs = np.stack([en.space.from_pose(f.root_translation, f.rotvecs) for f in window])
     xc = xs[len(window) // 2]
     mean = (w[:, None] * xs).sum(axis=0) / w.sum()
-    floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
-    x = xc
-    for part in (1.0, 0.75, 0.5, 0.25):
-        xp = xc + part * (mean - xc)
-        if params.max_iou_loss >= 1 or iou(en.terms(xp)[-1], en.target.mask) >= floor:
-            x = xp
-            break
+    joints = np.stack([en.poser.pose(f.root_translation, f.rotvecs).joints for f in window])  # (n, J, 3) [m]
+    jump = float(np.linalg.norm(np.diff(joints, axis=0), axis=2).max()) if len(window) > 1 else 0.0
+    x = mean
+    if jump <= params.jump_m and params.max_iou_loss < 1:
+        floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
+        x = xc
+        for part in (1.0, 0.75, 0.5, 0.25):
+            xp = xc + part * (mean - xc)
+            if iou(en.terms(xp)[-1], en.target.mask) >= floor:
+                x = xp
+                break
     r = _result(en, x, params.fit.frame, en.evals, time.perf_counter() - t0)
     return replace(r, evaluations=centre.evaluations, seconds=round(r.seconds + centre.seconds, 3))
 
