@@ -25,7 +25,7 @@ from pydantic import Field, model_validator
 from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
-from tasks.body.fit import PoseFit, PoseFitParams, _frame_energy, _result, optimise_pose
+from tasks.body.fit import PoseEnergy, PoseFit, PoseFitParams, _frame_energy, _result, optimise_pose
 from tasks.body.keypoints import Keypoints
 from tasks.body.rig import Rig
 from tasks.body.silhouette import iou
@@ -97,6 +97,14 @@ class SmoothPoseParams(TaskParams):
         return self
 
 
+def _largest_step(en: PoseEnergy, window: list[PoseFit]) -> float:
+    """[m] the furthest any joint moves between consecutive fits of `window`."""
+    if len(window) < 2:
+        return 0.0
+    joints = np.stack([en.poser.pose(f.root_translation, f.rotvecs).joints for f in window])  # (n, J, 3)
+    return float(np.linalg.norm(np.diff(joints, axis=0), axis=2).max())
+
+
 @task(version=2)
 def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit], params: SmoothPoseParams,
                 keypoints: Keypoints | None = None) -> PoseFit:
@@ -138,10 +146,8 @@ def smooth_pose(rig: Rig, mask: np.ndarray, camera: Camera, window: list[PoseFit
     xs = np.stack([en.space.from_pose(f.root_translation, f.rotvecs) for f in window])
     xc = xs[len(window) // 2]
     mean = (w[:, None] * xs).sum(axis=0) / w.sum()
-    joints = np.stack([en.poser.pose(f.root_translation, f.rotvecs).joints for f in window])  # (n, J, 3) [m]
-    jump = float(np.linalg.norm(np.diff(joints, axis=0), axis=2).max()) if len(window) > 1 else 0.0
     x = mean
-    if jump <= params.jump_m and params.max_iou_loss < 1:
+    if params.max_iou_loss < 1 and _largest_step(en, window) <= params.jump_m:
         floor = iou(en.terms(xc)[-1], en.target.mask) - params.max_iou_loss
         x = xc
         for part in (1.0, 0.75, 0.5, 0.25):
