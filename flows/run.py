@@ -11,6 +11,8 @@ from __future__ import annotations
 import logging
 import os
 import time
+import heapq
+import itertools
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -86,6 +88,9 @@ class SyncExecutor:
 
     def pending(self) -> int:
         return len(self.queue)
+
+    def slots(self) -> int:
+        return 1
 
     def cancel(self) -> None:
         self.queue.clear()
@@ -180,14 +185,22 @@ class DaskExecutor:
         self._load: Counter[str] = Counter()  # nodes in flight on each worker, as placed here
         self._on: dict[str, str] = {}  # future key -> the worker it was placed on
         self._pool: tuple[float, list[str]] = (-1e9, [])
+        self._threads = 0
 
     def _workers(self) -> list[str]:
         """The cluster's worker addresses, asked again at most every 5 s (workers may join or leave)."""
         t, pool = self._pool
         if time.monotonic() - t > 5.0:
-            pool = sorted(self.client.scheduler_info().get("workers", {}))
+            info = self.client.scheduler_info().get("workers", {})
+            pool = sorted(info)
             self._pool = (time.monotonic(), pool)
+            self._threads = sum(int(w.get("nthreads", 1)) for w in info.values())
         return pool
+
+    def slots(self) -> int:
+        """Nodes the cluster runs at once: its worker threads (at least 1)."""
+        self._workers()
+        return max(1, self._threads)
 
     def place(self, near: str | None) -> str | None:
         """The worker for a node: `near`, the one holding its first input in memory, while no
@@ -388,7 +401,16 @@ class Runner:
             waiting[nid] = len(ups)
             for u in ups:
                 dependents.setdefault(u, []).append(nid)
-        ready = deque(nid for nid in todo if waiting[nid] == 0)
+        # ready nodes, most urgent (longest chain behind them) first, in graph order on a tie
+        ready: list[tuple[int, int, str]] = []
+        tie = itertools.count()
+
+        def push(nid: str) -> None:
+            heapq.heappush(ready, (-priority[nid], next(tie), nid))
+
+        for nid in todo:
+            if waiting[nid] == 0:
+                push(nid)
         failure: NodeFailed | None = None
         in_flight = len(self._flying)
         where: dict[str, str] = {}
@@ -403,24 +425,44 @@ class Runner:
             for dep in dependents.get(nid, ()):
                 waiting[dep] -= 1
                 if waiting[dep] == 0:
-                    ready.append(dep)
+                    push(dep)
+
+        def imminent(nid: str) -> int:
+            """The most urgent of the nodes that wait for `nid` and otherwise only for nodes in
+            flight (0: none): what will be ready as soon as the workers are done."""
+            return max((priority[d] for d in dependents.get(nid, ())
+                        if all(u.node in res.digests or u.node in self._flying for u in graph[d].deps())), default=0)
 
         try:
             while ready or in_flight:
+                reserved: int | None = None
                 while ready and failure is None:
-                    nid = ready.popleft()
+                    nid = ready[0][2]
                     node = graph[nid]
-                    key = self.key_of(node, res.digests)
+                    key = res.keys.get(nid) or self.key_of(node, res.digests)
                     res.keys[nid] = key
                     ref = self.store.lookup(key)
                     if ref is not None:
+                        heapq.heappop(ready)
                         finish(nid, ref.outputs, True)
                         continue
+                    if in_flight and in_flight >= self.executor().slots():
+                        # every worker is busy, so this node would queue on one; where the nodes
+                        # in flight are all that a more urgent one waits for (the next link of a
+                        # chain), that one takes the next free worker instead: queued behind the
+                        # return pass's fits, yoga's outward chain of poses ran 1.4x slower
+                        if reserved is None:
+                            reserved = max((imminent(x) for x in self._flying), default=0)
+                        if priority[nid] < reserved:
+                            break
+                    heapq.heappop(ready)
                     payload = payload_for(node, self.recipes[nid], key, res.digests, res.keys)
                     near = next((where[d.node] for d in node.deps() if d.node in where), None)
                     self.executor().submit(nid, payload, priority=priority[nid], near=near)
                     self._flying.add(nid)
                     in_flight += 1
+                    if reserved is not None:
+                        reserved = max(reserved, imminent(nid))
                 if failure is not None:
                     ready.clear()
                 if not in_flight or (until is not None and until in res.digests and failure is None):

@@ -128,10 +128,13 @@ def test_a_run_until_a_node_submits_it_and_what_it_needs_first(store):
         submit(node_id, payload, priority, near)
 
     ex.submit = recording
-    runner.run(g, until="toy/add/5")
+    res = runner.run(g, until="toy/add/5")
     first = {"toy/source/5", "toy/add/5"}
-    assert first <= set(seen) and min(seen[n] for n in first) > max(p for n, p in seen.items() if n not in first)
-    assert seen["toy/source/0"] > seen["toy/source/4"]  # otherwise the critical path leads
+    assert first <= set(seen) and min(seen[n] for n in first) > max((p for n, p in seen.items() if n not in first), default=0)
+    runner.run(g, known=res)  # the rest, as the next call takes them
+    order = list(seen)
+    assert set(order) == set(g.nodes) and order[:2] == ["toy/source/5", "toy/add/5"]
+    assert order.index("toy/source/0") < order.index("toy/source/4")  # otherwise the critical path leads
 
 
 def test_chain_order():
@@ -279,6 +282,46 @@ def test_per_frame_values_are_remembered_under_the_digests_they_read(tmp_path):
     assert all(list(v) == ["f", "sq"] for v in first.values())  # keys sorted, as a remembered value comes back
     assert run({0: "a" * 64, 1: "b" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2]  # all remembered
     assert run({0: "a" * 64, 1: "d" * 64, 2: "c" * 64}) == first and calls == [0, 1, 2, 1]  # frame 1's input changed
+
+
+def test_the_next_link_of_a_chain_takes_the_next_free_worker(store):
+    """While every worker is busy, a ready node does not queue on one when a node in flight is
+    the last input of a more urgent node (the next link of a chain): that one takes the next
+    free worker. Two slots, nodes finishing in the order submitted: a 6-frame chain and 8
+    independent nodes that would otherwise all queue ahead of its links."""
+    from flows.run import SyncExecutor
+
+    class TwoSlots(SyncExecutor):
+        def __init__(self, url: str) -> None:
+            super().__init__(url)
+            self.events: list[tuple[str, str]] = []
+
+        def slots(self) -> int:
+            return 2
+
+        def submit(self, node_id, payload, priority, near=None):
+            self.events.append(("submit", node_id))
+            super().submit(node_id, payload, priority, near)
+
+        def next_done(self):
+            out = super().next_done()
+            self.events.append(("done", out[0]))
+            return out
+
+    g = chain_graph(6, Edits())
+    for i in range(8):
+        g.add(Node(f"toy/extra/{i}", t.source, "toy", params=t.SourceParams(frame=100 + i)))
+    runner = Runner(store, scheduler="sync")
+    runner._executor = ex = TwoSlots(store.url)
+    res = runner.run(g)
+    assert res.computed == len(g)
+    ev = ex.events
+    for f in range(5):  # the last link is a leaf, no more urgent than the independent nodes
+        nid = f"toy/state/{f}"
+        a, b = ev.index(("submit", nid)), ev.index(("done", nid))
+        ahead = [n for kind, n in ev[a:b] if kind == "done"]
+        assert len(ahead) <= 1, (nid, ahead)  # at most the one other worker's node finished first
+    assert all(("done", f"toy/extra/{i}") in ev for i in range(8))  # and the rest still ran
 
 
 def test_a_node_goes_with_its_input_unless_that_worker_is_busier():
