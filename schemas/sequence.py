@@ -142,6 +142,13 @@ class BodySpec(_Model):
         "after a chain has tracked its frames away from its initial pose, walk them again from its far end back, each "
         "frame fitted from both its outward fit and its neighbour's return, the lower energy kept (tasks/body/track.py; "
         "two more fits per frame, one of them beside the way out); false: one pass, as the thesis"))
+    return_window_s: float = Field(default=2.0, ge=0, description=(
+        "the return pass in walks of this many seconds each (tasks/body/track.py, flows/stages/body.py "
+        "return_walks), each starting from the outward fit return_lead_s beyond its window, so that the walks run "
+        "beside the way out instead of after it; 0: one walk from the chain's far end"))
+    return_lead_s: float = Field(default=0.0, ge=0, description=(
+        "seconds a windowed return walks through beyond its window before reaching it (at most return_window_s; "
+        "those frames are fitted twice more and dropped)"))
     smooth_s: float = Field(default=0.12, ge=0, description=(
         "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/track.py "
         "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "
@@ -154,6 +161,13 @@ class BodySpec(_Model):
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))
+
+    @model_validator(mode="after")
+    def _lead_within_window(self) -> "BodySpec":
+        if self.return_window_s > 0 and self.return_lead_s > self.return_window_s:
+            raise ValueError(f"return_lead_s ({self.return_lead_s}) must be at most return_window_s "
+                             f"({self.return_window_s}): a walk's lead-in lies in the next window")
+        return self
 
 
 class LightSpec(_Model):

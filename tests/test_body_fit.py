@@ -924,6 +924,57 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     assert ctx.outputs["body"]["fits"][1].node == "body/pose/000001"
 
 
+def test_a_windowed_return_pass_walks_each_window_from_the_way_out_beyond_it(tmp_path, store):
+    """With `return_window_s`, the return pass walks each window from the outward fit a lead-in
+    beyond it: no walk waits for another's returns, so the walks can run beside the way out;
+    the lead-in's fits only carry the walk, and every frame's fit is its own window's return."""
+    import pydantic
+    from flows import sequences
+    from flows.status import plan
+    from schemas.sequence import BodySpec
+
+    d = tmp_path / "sequences"
+    d.mkdir()
+    # 8 frames at 25 fps: the chain 0 -> 7; windows of 3 frames (0.12 s), a lead-in of 1 (0.04 s)
+    (d / "u.yaml").write_text("name: u\nsource: {kind: synthetic, recipe: yoga, params: {frames: 8, width: 64, height: 36, "
+                              "truth_keyframes: 8}}\nbody: {keypoints: false, return_window_s: 0.12, return_lead_s: 0.04}\n")
+    (d / "u.edits.yaml").write_text("pose_keyframes: [{frame: 0, preset: mountain}]\n")
+    ctx, _ = plan(sequences.load("u", d), store)
+    nodes = ctx.graph.nodes
+    prev = lambda nid: nodes[nid].inputs["prev"].node
+    # walk 1: frames 3, 2, 1, from frame 5's outward fit through frame 4 as its lead-in
+    assert prev("body/return/lead/neighbour/000004") == "body/pose/000005"
+    assert nodes["body/return/lead/outward/000004"].inputs["start"].node == "body/pose/000004"
+    assert prev("body/return/neighbour/000003") == "body/return/lead/000004"
+    assert prev("body/return/neighbour/000001") == "body/return/000002"
+    assert nodes["body/return/outward/000002"].inputs["start"].node == "body/pose/000002"
+    # walk 2: frames 6, 5, 4 from the chain's far end, which keeps its outward fit
+    assert prev("body/return/neighbour/000006") == "body/pose/000007"
+    assert prev("body/return/neighbour/000004") == "body/return/000005"
+    assert "body/return/000007" not in nodes and "body/return/lead/000003" not in nodes
+
+    def upstream(nid: str) -> set[str]:
+        seen, todo = set(), [nid]
+        while todo:
+            for dep in nodes[todo.pop()].deps():
+                if dep.node not in seen:
+                    seen.add(dep.node)
+                    todo.append(dep.node)
+        return seen
+    first = upstream("body/return/000001")
+    assert not {n for n in first if n.startswith("body/return/") and not n.startswith("body/return/lead/")} - {
+        f"body/return/{k}/00000{f}" for k in ("neighbour", "outward") for f in (1, 2, 3)} - {
+        f"body/return/00000{f}" for f in (2, 3)}  # walk 1 reads no return of walk 2
+    assert "body/pose/000006" not in first  # nor the way out beyond its start
+    # the filter reads every frame's own return, never a lead-in's
+    window = [w.node for w in nodes["body/smooth/000004"].inputs["window"]]
+    assert window == ["body/return/000002", "body/return/000003", "body/return/000004", "body/return/000005",
+                      "body/return/000006"]
+    # a lead-in longer than the window is refused, naming both settings
+    with pytest.raises(pydantic.ValidationError, match="return_lead_s.*return_window_s"):
+        BodySpec(return_window_s=1.0, return_lead_s=2.0)
+
+
 def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body):
     """A real clip's default camera (at the origin, looking down +Z) defines no floor: the
     initial pose stands anny upright, facing the camera, at the depth the mask's height gives."""

@@ -1,6 +1,7 @@
 """Body stage: initial pose edits -> shape at the reference frame -> rig -> per-frame pose
-chains from every initial pose, forward and backward, each walked again from its far end back
-(tasks/body/track.py, BodySpec.return_pass) -> the track filtered over time (`smooth_pose`,
+chains from every initial pose, forward and backward, each walked again towards its initial pose
+in windows that start from the way out just beyond them (tasks/body/track.py, `return_walks`,
+BodySpec.return_pass, return_window_s) -> the track filtered over time (`smooth_pose`,
 BodySpec.smooth_s) -> the frames near a per-joint keyframe refitted towards it
 (tasks/body/retouch.py)."""
 
@@ -80,6 +81,34 @@ def pose_chains(frames: list[int], anchors: list[int]) -> list[list[int]]:
         ahead = [f for f in frames if k < f <= hi]
         chains += [c for c in ([k, *back], [k, *ahead]) if len(c) > 1]
     return chains
+
+
+def return_walks(tail: list[int], window: int, lead: int) -> list[tuple[int, list[int], list[int]]]:
+    """The return pass over `tail` (a chain's frames after its initial pose, in outward order)
+    as walks `(start, lead, own)`, in walk order: the frame whose outward fit a walk starts
+    from, the frames it walks through first (fitted, then dropped) and its own frames (whose
+    return it gives). window 0: one walk from the chain's far end, which keeps its outward fit.
+    Otherwise a walk per `window` frames, starting from the outward fit `lead` frames beyond
+    the window, so that it can run as soon as the way out has passed there instead of after
+    the whole chain: the walks run beside the way out and beside each other.
+
+    >>> return_walks([1, 2, 3, 4, 5, 6, 7], 0, 0)
+    [(7, [], [6, 5, 4, 3, 2, 1])]
+    >>> return_walks([1, 2, 3, 4, 5, 6, 7], 3, 1)
+    [(5, [4], [3, 2, 1]), (7, [], [6, 5, 4])]
+    """
+    if window < 0 or lead < 0 or (window and lead > window):
+        raise InputError(f"return pass: window {window} and lead {lead} frames; expected both >= 0 and lead <= window")
+    n = len(tail)
+    if n < 2:
+        return []
+    size = window or n
+    walks = []
+    for lo in range(0, n - 1, size):
+        hi = lo + size  # the window's frames: tail[lo:hi]
+        s = min(n - 1, hi + lead)  # where the walk starts
+        walks.append((tail[s], tail[hi:s][::-1], tail[lo:min(hi, s)][::-1]))
+    return walks
 
 
 def steering(chain: list[int], keys: set[int], span: int) -> dict[int, int]:
@@ -222,22 +251,32 @@ def build(ctx: Context) -> bool:
             if f in carried:  # the tracking goes on from the corrected pose
                 fits[f] = prev = refit(f, tracked[f], tracked[f], f)
         if spec.return_pass:
-            # the way back, from the chain's far end towards its initial pose; a carried keyframe
-            # ends a stretch, and the stretch before it starts from its outward fit, so that the
-            # frames before an edit do not depend on it. Each frame's two optimisations, from the
-            # neighbour's return and from its own outward fit, are two nodes, side by side
-            back: Out | None = None
-            for f in reversed(chain[1:]):
-                if back is not None and f not in carried:
+            # the way back, in walks from beyond each window towards the initial pose (one walk
+            # from the chain's far end by default); a carried keyframe keeps its fit and the
+            # frames before it go on from its outward fit, so that they do not depend on the
+            # edit. Each frame's two optimisations, from the neighbour's return and from its own
+            # outward fit, are two nodes, side by side; a walk's lead-in frames are fitted the
+            # same way under their own names, and only carry the walk into its window
+            outward = dict(tracked)
+            window = int(round(spec.return_window_s * fps))
+            lead = min(int(round(spec.return_lead_s * fps)), window)  # the spec keeps it within the window
+            for start, lead_in, own in return_walks(chain[1:], window, lead):
+                back = outward[start]
+                for f in [*lead_in, *own]:
+                    if f in carried:
+                        back = outward[f]
+                        continue
+                    pre = "body/return/lead" if f in lead_in else "body/return"
                     common = {"rig": Out(rig.id), "mask": masks[f], "camera": camera, "prev": back, **kp(f)}
                     fp = PoseFitParams(frame=f, energy=energy, method=method)
-                    first = ctx.add(Node(f"body/return/neighbour/{f:06d}", fit_pose, STAGE, inputs=common, params=fp, frame=f))
-                    second = ctx.add(Node(f"body/return/outward/{f:06d}", refine_outward, STAGE,
-                                          inputs={**common, "start": tracked[f]}, params=fp, frame=f))
-                    node = ctx.add(Node(f"body/return/{f:06d}", return_pose, STAGE,
+                    first = ctx.add(Node(f"{pre}/neighbour/{f:06d}", fit_pose, STAGE, inputs=common, params=fp, frame=f))
+                    second = ctx.add(Node(f"{pre}/outward/{f:06d}", refine_outward, STAGE,
+                                          inputs={**common, "start": outward[f]}, params=fp, frame=f))
+                    node = ctx.add(Node(f"{pre}/{f:06d}", return_pose, STAGE,
                                         inputs={"neighbour": Out(first.id), "outward": Out(second.id)}, params=ReturnParams(frame=f), frame=f))
-                    fits[f] = tracked[f] = Out(node.id)
-                back = tracked[f]
+                    back = Out(node.id)
+                    if f not in lead_in:
+                        fits[f] = tracked[f] = back
     reach = int(round(spec.smooth_s * fps))  # the triangle's half-width [frames]
     if reach >= 2:  # the automatic track filtered over time; initial poses and carried keyframes kept
         weights = tuple(float(reach - abs(k)) for k in range(1 - reach, reach))

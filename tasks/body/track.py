@@ -1,7 +1,10 @@
 """Passes over a whole pose track, beyond the thesis (whose chains walk each frame once).
 
 - The return pass: a chain, having tracked its frames away from its initial pose
-  (`fit_pose`, tasks/body/fit.py), walks them again from its far end back. Each frame is
+  (`fit_pose`, tasks/body/fit.py), walks them again towards it, in walks of 2 s each from
+  the outward fit just beyond their window (flows/stages/body.py `return_walks`,
+  BodySpec.return_window_s; 0: one walk from the chain's far end), so that the walks run
+  beside the way out and beside each other instead of after it. Each frame is
   optimised twice under the same energy, E_pose with the return's fit of the neighbouring
   frame one step further out as the smoothing reference: from that neighbour's pose
   (`fit_pose` again) and from the frame's own outward fit (`refine_outward`); `return_pose`
