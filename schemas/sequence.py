@@ -145,7 +145,9 @@ class BodySpec(_Model):
     return_window_s: float = Field(default=2.0, ge=0, description=(
         "the return pass in walks of this many seconds each (tasks/body/track.py, flows/stages/body.py "
         "return_walks), each starting from the outward fit return_lead_s beyond its window, so that the walks run "
-        "beside the way out instead of after it; 0: one walk from the chain's far end"))
+        "beside the way out instead of after it (yoga's body stage on 2 workers 1.75x faster than on 1, against 1.31x; "
+        "IoU 0.904, MPJPE 69.6 mm against 0.903, 68.6 mm, but 3 frames under IoU 0.8 against 1, at a window's end); "
+        "0: one walk from the chain's far end"))
     return_lead_s: float = Field(default=0.0, ge=0, description=(
         "seconds a windowed return walks through beyond its window before reaching it (at most return_window_s; "
         "those frames are fitted twice more and dropped)"))
