@@ -195,6 +195,9 @@ class LightSpec(_Model):
         "distance [m] of the candidate lights from the body's centre; None: chosen from the frames (the distance whose "
         "lights explain the colour samples of `radius_frames` frames best, see tasks/light/illum.py light_radius)"))
     radius_frames: int = Field(default=6, ge=1, description="frames, evenly spread, the lights' distance is chosen on")
+    place: int = Field(default=2, ge=0, description=(
+        "the brightest lights of every frame's final solve moved off the candidates' grid to where they explain the "
+        "samples best (tasks/light/place.py; 0: the grid alone, the thesis')"))
     hand_px: float = Field(default=0.0, ge=0, description=(
         "with the pose detector's landmarks: leave a fitted hand out of the colour samples in the frames where it lies "
         "farther than this [px at 1080p] from the detected hand (0: off; see tasks/light/sample.py for what 30 did)"))

@@ -537,14 +537,14 @@ def test_merging_keeps_a_split_light_whole_where_pruning_dropped_it():
     d = (pos - centre) / 3.0
     key = int(np.argmax(d @ np.array([0.6, -0.6, 0.53])))
     # a weak fill from the other side, split by the solve over the candidates within 9 deg of
-    # it (all within 18 deg of each other) at 0.4 % of the luminous intensity each (below
-    # min_share 0.5 %), more than 1 % together
+    # it (all within 18 deg of each other) at 0.15 % of the light on the centre each (below
+    # min_share 0.2 %), more than 0.4 % together
     fill_dir = np.array([-0.7, -0.5, 0.5]) / np.linalg.norm([-0.7, -0.5, 0.5])
     fill = np.nonzero(d @ fill_dir > np.cos(np.radians(9.0)))[0]
     assert len(fill) >= 3
     inten = np.zeros((len(pos), 3), np.float32)
     inten[key] = 1.0
-    inten[fill] = 0.004
+    inten[fill] = 0.0015
     raw = Lights(positions=pos, intensity=inten, ambient=np.zeros(3, np.float32), centre=centre, valid=True,
                  residual=0.0, points=10, active=1 + len(fill), frame=0)
     pruned = smooth_lights([raw], SmoothParams(frame=0, merge_deg=0))
@@ -662,3 +662,59 @@ def test_frames_without_the_body_borrow_lights_and_are_flagged(tmp_path):
     seen, gone = ctx.read(o["lights"][1], Lights), ctx.read(o["lights"][4], Lights)
     assert seen.valid and not gone.valid and gone.intensity.max() > 0  # the last frame with a body lends its lights
     assert np.isclose(gone.intensity.sum(), ctx.read(o["lights"][3], Lights).intensity.sum(), rtol=1e-5)
+
+
+def test_placing_the_brightest_light_finds_a_near_light_between_the_candidates():
+    from pydantic import ValidationError
+
+    from tasks.light.place import PlaceParams, place_lights
+
+    # a key light 1.35 m from the sphere's centre: the candidates sit at 3 m, ~10 deg apart
+    key = PointLight(np.array([-0.8, -0.9, 1.6]), np.array([6.0, 5.5, 5.0]))
+    sc = Scene(frames=1, lights=[key, LIGHTS[1]])
+    s, b, a = sc.samples(0), sc.bodies[0], _known_albedo(sc)
+    p = LightParams(frame=0)
+    y = light_system(s, b, sc.topology, sc.camera, p)
+    grid, grid_sh = solve_frame_lights(y, s, a, b, sc.topology, p)
+    off, off_sh = place_lights(y, s, a, b, sc.topology, PlaceParams(frame=0, light=p))
+    assert off.valid and off.residual < 0.6 * grid.residual, (grid.residual, off.residual)
+    moved = np.nonzero(np.any(off.positions != y.positions, axis=1))[0]
+    assert 1 <= len(moved) <= 2
+    near = np.linalg.norm(off.positions[moved] - key.position, axis=1).min()
+    assert near < 0.25, off.positions[moved]  # the grid's nearest candidate is 1.7 m from it
+    assert (off_sh[~s.valid] == 0).all() and off_sh.shape == grid_sh.shape
+    relit = [relight_frame(sc.frames[0], sc.masks[0], b, sc.topology, a, L, s, sc.camera, RelightParams(frame=0, scale=1.0)).psnr
+             for L in (grid, off)]
+    assert relit[1] > relit[0] + 2, relit
+    # deterministic, and with count 0 the grid solve itself
+    again, _ = place_lights(y, s, a, b, sc.topology, PlaceParams(frame=0, light=p))
+    assert np.array_equal(again.positions, off.positions) and np.array_equal(again.intensity, off.intensity)
+    none, _ = place_lights(y, s, a, b, sc.topology, PlaceParams(frame=0, light=p, count=0))
+    assert np.array_equal(none.intensity, grid.intensity) and np.array_equal(none.positions, grid.positions)
+    with pytest.raises(ValidationError, match="grid solve's params are for frame 0, the placement's for frame 3"):
+        PlaceParams(frame=3, light=p)
+
+
+def test_smoothing_keeps_a_placed_light_where_it_is_and_the_light_it_sheds():
+    # three frames whose brightest light was placed 1.5 m from the body, between the 3-m candidates
+    centre = np.array([0, 0, 1.0], np.float32)
+    pos = _cap(centre, np.array([0, -1.0, 0]))
+    window = []
+    for f, az in enumerate((-4.0, 0.0, 4.0)):
+        a = np.radians(az - 40.0)
+        p = pos.copy()
+        p[0] = centre + 1.5 * np.array([np.sin(a) * 0.8, -np.cos(a) * 0.8, 0.6])
+        inten = np.zeros((len(pos), 3), np.float32)
+        inten[0] = (2.0, 1.8, 1.6)
+        inten[5] = 0.3  # a candidate far from it, on the grid
+        window.append(Lights(positions=p, intensity=inten, ambient=np.zeros(3, np.float32), centre=centre, valid=True,
+                             residual=0.0, points=10, active=2, frame=f))
+    out = smooth_lights(window, SmoothParams(frame=1, fps=25.0, sigma_s=0.04))
+    on = np.nonzero(out.intensity.max(1) > 0)[0]
+    r = np.linalg.norm(out.positions[on] - centre, axis=1)
+    k = on[np.argmin(r)]
+    assert np.linalg.norm(out.positions[k] - centre) == pytest.approx(1.5, abs=1e-3)  # not moved out onto the grid
+    d = (out.positions[k] - centre) / 1.5
+    assert np.degrees(np.arccos(np.clip(d @ ((window[1].positions[0] - centre) / 1.5), -1, 1))) < 1.0  # the mean direction
+    assert np.allclose(out.intensity[k], (2.0, 1.8, 1.6), rtol=1e-3)  # the same light on the body
+    assert len(on) == 2 and np.allclose(out.intensity[on[on != k][0]], 0.3, rtol=1e-3)

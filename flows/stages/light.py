@@ -20,6 +20,7 @@ from flows.stages.body import floor_of
 from schemas.errors import InputError
 from tasks.light.albedo import Albedo, AlbedoParams, PatchParams, RefineParams, balance_albedo, estimate_albedo, refine_albedo
 from tasks.light.illum import ChooseParams, LightParams, Lights, RadiusParams, choose_albedo, light_radius, light_system, solve_frame_lights
+from tasks.light.place import PlaceParams, place_lights
 from tasks.light.relight import Relit, RelightParams, relight_frame
 from tasks.light.sample import SampleParams, sample_colors
 from tasks.light.smooth import SmoothParams, smooth_lights
@@ -110,12 +111,18 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
     rounds_at = sample_frames(indices, spec.refine_frames) if spec.refine_frames else list(indices)
 
     def solve(tag_r: str, albedo: Out, final: bool = False) -> dict[int, Out]:
+        """The rounds' solves on the candidates' grid; the final ones with the brightest lights placed off it."""
         raw: dict[int, Out] = {}
         smp, sys_, geo_ = (samples, systems, bodies) if final else (a_samples, a_systems, unsteered)
         for f in indices if final else rounds_at:
-            n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE,
-                             inputs={"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo},
-                             params=LightParams(frame=f, **lp), outputs=("lights", "shading"), frame=f))
+            inputs = {"system": sys_[f], "samples": smp[f], "albedo": albedo, "body": geo_[f], "topology": topo}
+            if final and spec.place > 0:
+                n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", place_lights, STAGE, inputs=inputs,
+                                 params=PlaceParams(frame=f, light=LightParams(frame=f, **lp), count=spec.place),
+                                 outputs=("lights", "shading"), frame=f))
+            else:
+                n = ctx.add(Node(f"light/{tag}raw/{tag_r}{f:06d}", solve_frame_lights, STAGE, inputs=inputs,
+                                 params=LightParams(frame=f, **lp), outputs=("lights", "shading"), frame=f))
             raw[f] = Out(n.id, "lights")
         return raw
 
@@ -131,8 +138,8 @@ def build_variant(ctx: Context, which: str) -> dict[str, Any] | str:
         albedos.append(Out(albedo.id))
         rounds_raw.append(solve(f"{r}/", albedos[-1]))
     fitted = [raw[f] for raw in rounds_raw for f in rounds_at]
-    # the round whose lights fit best; lights solved with it again are the cached ones of that round (unless the
-    # white balance below changes it: then every frame's lights are solved again, ~0.04 s each)
+    # the round whose lights fit best; with light.place 0 its lights solved again are the cached ones of that round
+    # (unless the white balance below changes it); placing the lights solves every frame again (~0.08 s each)
     albedo = ctx.add(Node(f"light/{tag}albedo", choose_albedo, STAGE, inputs={"albedos": albedos, "lights": fitted},
                           params=ChooseParams(frames=len(rounds_at))))
     if spec.white == "patch":  # the actor's palest clothing taken for grey, once the rounds are done
@@ -286,8 +293,8 @@ def variant_metrics(ctx: Context, o: dict[str, Any]) -> dict[str, float]:
     per = ctx.per_frame(f"light-metrics/{o['geometry']}", frames, refs, frame)
     relit = [ctx.read(r, Relit).psnr for r in o["relit"].values()]
     # a frame's work: its samples, its light system, its final light solve (a cached one where a round solved
-    # the frame), and its share of the rounds' solves
-    rounds_at = set(o["rounds_at"])
+    # the frame and the lights stay on the grid), and its share of the rounds' solves
+    rounds_at = set(o["rounds_at"]) if ctx.seq.spec.light.place == 0 else set()
     final = [0.0 if f in rounds_at else w for f, w in zip(frames, ctx.wall_s([o["raw"][f] for f in frames]))]
     shared = sum(sum(ctx.wall_s(list(r.values()))) for r in o["rounds_raw"]) / max(1, len(frames))
     per_frame = np.sum([ctx.wall_s([o["samples"][f] for f in frames]), ctx.wall_s([o["systems"][f] for f in frames]), final],

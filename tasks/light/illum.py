@@ -445,10 +445,13 @@ def grouped(lum: np.ndarray, dirs: np.ndarray, cone_deg: float):
 
 def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
     """The active candidates grouped into lights (a light the solver split between
-    neighbouring candidates counts as one): see `grouped`. Returns the groups' unit
+    neighbouring candidates counts as one): see `grouped`. A light's luminance is the luminous
+    irradiance it gives the centre (intensity / distance^2: the candidates share one distance,
+    a light placed off their grid, tasks/light/place.py, does not). Returns the groups' unit
     directions (G, 3) float32 from the centre (the luminance-weighted mean) and their
     luminances (G,) float32, brightest group first; empty when dark."""
-    lum = lights.intensity @ LUMA
+    r2 = ((lights.positions - lights.centre[None]) ** 2).sum(1)
+    lum = (lights.intensity @ LUMA) / np.maximum(r2, 1e-12)
     d = lights.directions()
     dirs, power = [], []
     for _, near, mean in grouped(lum, d, cone_deg):
@@ -459,7 +462,7 @@ def light_groups(lights: Lights, cone_deg: float = 25.0) -> tuple[np.ndarray, np
 
 def dominant_direction(lights: Lights, cone_deg: float = 25.0) -> np.ndarray:
     """(3,) unit direction from the centre toward the strongest light: the direction of the
-    first of light_groups (the intensity-weighted mean direction of the active candidates
+    first of light_groups (the luminance-weighted mean direction of the active candidates
     within `cone_deg` of the brightest). Zero vector when dark."""
     dirs, _ = light_groups(lights, cone_deg)
     return dirs[0] if len(dirs) else np.zeros(3, np.float32)

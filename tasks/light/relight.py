@@ -74,7 +74,8 @@ def relight_frame(frame: np.ndarray, mask: np.ndarray, body: PosedSurface, topol
 
 def light_map(lights: Lights, R: np.ndarray, size: int = 160, truth: np.ndarray | None = None) -> np.ndarray:
     """(size, size, 3) uint8: the candidate hemisphere as the camera sees it (orthographic),
-    each active light a dot in its colour, sized by intensity (a ring when it lies behind
+    each active light a dot in its colour, sized by the light it sheds on the body's centre
+    (intensity / distance^2) (a ring when it lies behind
     the body's centre, seen from the camera); grey dots are the candidates;
     `truth` (K, 3) directions are drawn as white rings."""
     img = np.full((size, size, 3), 20, np.uint8)
@@ -86,7 +87,7 @@ def light_map(lights: Lights, R: np.ndarray, size: int = 160, truth: np.ndarray 
     dirs = lights.directions().astype(np.float64)
     for d in dirs:
         cv2.circle(img, px(d), 1, (60, 60, 60), -1)
-    lum = lights.intensity @ LUMA
+    lum = (lights.intensity @ LUMA) / np.maximum(((lights.positions - lights.centre[None]) ** 2).sum(1), 1e-12)
     if lum.max() > 0:
         for j in np.argsort(lum):
             if lum[j] <= 0:
