@@ -511,10 +511,12 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     """The lighting stage on one core (the process pinned to one CPU, so Embree and OpenCV use
     one thread), on yoga frames rendered at 1080p from the true body, per frame:
     light.sample_s (colour sampling), light.system_s (the candidates' light transport, once),
-    light.solve_s (one light solve: NNLS and the shading), and light.frame_s = sampling +
-    system + the final solve + the frame's share of the albedo rounds' solves (the thesis'
-    round and LightSpec().refine rounds of least squares, each on LightSpec().refine_frames
-    frames of the sequence). Per sequence: light.albedo_s, the clustering of a `sequence_frames`-frame
+    light.solve_s (one light solve on the candidates' grid: NNLS and the shading),
+    light.place_s (the final solve: the grid solve with LightSpec().place lights then placed
+    off the grid, tasks/light/place.py), and light.frame_s = sampling + system + the final
+    solve + the frame's share of the albedo rounds' grid solves (the thesis' round and
+    LightSpec().refine rounds of least squares, each on LightSpec().refine_frames frames of the
+    sequence). Per sequence: light.albedo_s, the clustering of a `sequence_frames`-frame
     sequence's samples (the rendered frames' samples repeated, each copy with its own sensor
     noise: the real count and spread of samples), and light.refine_s, one least-squares
     albedo round over the refine_frames of them a round uses."""
@@ -523,6 +525,7 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     from schemas.sequence import LightSpec
     from tasks.light.albedo import AlbedoParams, RefineParams, estimate_albedo, refine_albedo
     from tasks.light.illum import LightParams, light_system, solve_frame_lights
+    from tasks.light.place import PlaceParams, place_lights
     from tasks.light.sample import ColorSamples, MeshTopology, PosedSurface, SampleParams, sample_colors
 
     import cv2
@@ -550,7 +553,7 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
         t0 = time.perf_counter()
         albedo = estimate_albedo(many, topo, shots[picked[0]][1], AlbedoParams())
         out["light.albedo_s"] = round(time.perf_counter() - t0, 3)
-        t_system, t_solve, shading = [], [], {}
+        t_system, t_solve, t_place, shading = [], [], [], {}
         for f, (shot, surf) in shots.items():
             p = LightParams(frame=f, floor=True)
             t0 = time.perf_counter()
@@ -559,6 +562,12 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
             t0 = time.perf_counter()
             shading[f] = solve_frame_lights(system, samples[f], albedo, surf, topo, p)[1]
             t_solve.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            if LightSpec().place:
+                place_lights(system, samples[f], albedo, surf, topo, PlaceParams(frame=f, light=p, count=LightSpec().place))
+            else:
+                solve_frame_lights(system, samples[f], albedo, surf, topo, p)
+            t_place.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         spread = min(sequence_frames, LightSpec().refine_frames or sequence_frames)  # the rounds' frames
         refine_albedo(many[:spread], [shading[picked[k % len(picked)]] for k in range(spread)], albedo, albedo, topo,
@@ -571,10 +580,12 @@ def bench_light(frames: int = 3, sequence_frames: int = 299) -> dict[str, float]
     out["light.sample_s"] = round(float(np.mean(t_sample)), 3)
     out["light.system_s"] = round(float(np.mean(t_system)), 3)
     out["light.solve_s"] = round(float(np.mean(t_solve)), 3)
-    out["light.frame_s"] = round(out["light.sample_s"] + out["light.system_s"] + (1 + rounds * share) * out["light.solve_s"], 3)
+    out["light.place_s"] = round(float(np.mean(t_place)), 3)
+    out["light.frame_s"] = round(out["light.sample_s"] + out["light.system_s"] + out["light.place_s"]
+                                 + rounds * share * out["light.solve_s"], 3)
     out["light.samples_per_frame"] = int(np.mean([s.valid.sum() for s in samples.values()]))
-    print(f"  light: sampling {out['light.sample_s']} s + system {out['light.system_s']} s + {1 + rounds * share:.2f} x solve "
-          f"{out['light.solve_s']} s = {out['light.frame_s']} s per 1080p frame; albedo of {sequence_frames} frames "
+    print(f"  light: sampling {out['light.sample_s']} s + system {out['light.system_s']} s + final solve {out['light.place_s']} s + "
+          f"{rounds * share:.2f} x grid solve {out['light.solve_s']} s = {out['light.frame_s']} s per 1080p frame; albedo of {sequence_frames} frames "
           f"{out['light.albedo_s']} s, a least-squares round {out['light.refine_s']} s", flush=True)
     return out
 
