@@ -75,10 +75,11 @@ def _nnls3(A: np.ndarray, albedo: np.ndarray, b: np.ndarray) -> tuple[np.ndarray
 def place_lights(system: LightSystem, samples: ColorSamples, albedo: Albedo, body: PosedSurface,
                  topology: MeshTopology, params: PlaceParams) -> tuple[Lights, np.ndarray]:
     """The frame's lights (as `solve_frame_lights`: the grid solve) with the params.count
-    brightest active ones (by their share of the rendered luminance) moved off the grid to where they explain the samples best, and the
-    shading (V, 3) float32 they give every validly sampled vertex (0 elsewhere). positions
-    [m] world; intensities linear RGB [W/sr]; the residual is the RMS of A x - b over the
-    solve's rows, as the grid solve's."""
+    brightest active ones (by their share of the rendered luminance) moved off the grid to
+    where they explain the samples best, and the shading (V, 3) float32 they give every
+    validly sampled vertex (0 elsewhere). positions [m] world; intensities linear RGB
+    [W/sr]; the residual is the RMS of A x - b over the solve's rows, as the grid solve's.
+    A frame without samples, or dark, comes back as the grid solve left it."""
     lights, shading = solve_frame_lights(system, samples, albedo, body, topology, params.light)
     x0 = lights.intensity.astype(np.float64)
     on = np.nonzero(x0.max(1) > 0)[0]
