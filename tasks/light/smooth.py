@@ -37,8 +37,10 @@ class SmoothParams(TaskParams):
     sigma_s: float = Field(default=0.06, gt=0, description="Gaussian std. dev. of the temporal filter [s] (1.5 frames at 25 fps)")
     merge_deg: float = Field(default=20.0, ge=0, lt=180, description=(
         "after filtering, lights within this angle of a brighter one are merged into it (0: no merging). Measured on "
-        "dynamic_light's 12 relit frames (true body; the candidates are about 10 deg apart): relit PSNR 27.3 dB with 31 "
-        "lights unmerged and unpruned, 27.5 dB with 8.2 lights at 15 deg, 27.5 dB with 6.8 at 20, 27.4 dB with 6.0 at 25"))
+        "dynamic_light's 12 relit frames (true body; the candidates are about 10 deg apart; every light on them): relit PSNR "
+        "27.3 dB with 31 lights unmerged and unpruned, 27.5 dB with 8.2 lights at 15 deg, 27.5 dB with 6.8 at 20, 27.4 dB "
+        "with 6.0 at 25. With the brightest lights placed off the grid, min_share 0.002: 28.40 dB at 20 deg, 27.84 at 30; "
+        "min_share 0.005: 27.82 at 20, 27.67 at 10, 27.04 at 5"))
     min_share: float = Field(default=0.002, ge=0, lt=1, description=(
         "after merging, drop lights below this share of the light on the body's centre; the rest keep theirs (rescaling "
         "them would move a weak front light's energy into a strong back light). A back light sheds most of that light "
