@@ -49,6 +49,12 @@ class SmoothParams(TaskParams):
         "28.49 dB (the raw lights) to 27.82 dB with 5.6 lights; 0.002: 28.40 dB with 7.7 lights; 0: 28.45 dB with 10.8"))
 
 
+def _on_body(positions: np.ndarray, centre: np.ndarray, intensity: np.ndarray) -> np.ndarray:
+    """(L,) the luminance each light (positions, intensity (L, 3)) sheds on `centre`: intensity / distance^2."""
+    r2 = ((np.asarray(positions, np.float64) - np.asarray(centre, np.float64)[None]) ** 2).sum(1)
+    return (np.asarray(intensity, np.float64) @ LUMA.astype(np.float64)) / np.maximum(r2, 1e-18)
+
+
 def pooled(window: list[Lights], weights: np.ndarray, me: Lights) -> tuple[np.ndarray, np.ndarray]:
     """The active lights of every frame of `window`, weighted: positions (N, 3) float64 [m]
     carried to `me`'s centre (each kept at its direction and distance from its own frame's
@@ -80,7 +86,7 @@ def merge_lights(positions: np.ndarray, centre: np.ndarray, intensity: np.ndarra
     d = pos - c[None]
     r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     dirs = d / r[:, None]
-    lum = (inten @ LUMA.astype(np.float64)) / (r * r)
+    lum = _on_body(pos, c, inten)
     out = np.zeros_like(inten)
     moved = np.zeros(len(pos), bool)
     for k, near, mean in grouped(lum, dirs, cone_deg):
@@ -105,7 +111,7 @@ def _slotted(me: Lights, positions: np.ndarray, inten: np.ndarray) -> tuple[np.n
     c = me.centre.astype(np.float64)
     d = positions - c[None]
     r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    lum = (inten @ LUMA.astype(np.float64)) / (r * r)
+    lum = _on_body(positions, c, inten)
     slot = np.argmax((d / r[:, None]) @ me.directions().astype(np.float64).T, axis=1) if len(d) else np.zeros(0, int)
     taken = np.zeros(len(out_pos), bool)
     for i in np.argsort(-lum, kind="stable"):
@@ -123,7 +129,7 @@ def _finish(me: Lights, pos: np.ndarray, inten: np.ndarray, ambient: np.ndarray,
     if params.merge_deg > 0:
         pos, inten = merge_lights(pos, me.centre, inten, params.merge_deg)
     pos, inten = _slotted(me, np.asarray(pos, np.float64), inten)
-    lum = (inten @ LUMA.astype(np.float64)) / np.maximum(((pos - me.centre[None]) ** 2).sum(1), 1e-18)  # on the body
+    lum = _on_body(pos, me.centre, inten)
     if lum.sum() > 0:
         inten[lum < params.min_share * lum.sum()] = 0.0
     inten = np.round(inten, 5).astype(np.float32)
@@ -138,9 +144,8 @@ def smooth_lights(window: list[Lights], params: SmoothParams, previous: Lights |
     lights of the valid frames in `window` (frames around params.frame, itself included), each
     frame's carried to this frame's body centre (`pooled`), merged (`merge_lights` within
     params.merge_deg), put into the slots of this frame's candidates nearest their directions,
-    and the faintest dropped. A
-    frame with no valid frame in its window takes `previous` (the smoothed lights of the frame
-    before), and is marked valid = False."""
+    and the faintest dropped. A frame with no valid frame in its window takes `previous` (the
+    smoothed lights of the frame before), and is marked valid = False."""
     me = [w for w in window if w.frame == params.frame]
     if len(me) != 1:
         raise InputError(f"smooth_lights: the window must hold frame {params.frame} once, got frames {[w.frame for w in window]}")
