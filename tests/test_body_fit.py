@@ -516,7 +516,7 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
     outward fit (refine_outward) under the same energy; return_pose keeps the lower, never above
     the better start, and counts every fit's time and evaluations."""
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, fit_pose
-    from tasks.body.track import ReturnParams, refine_outward, return_pose
+    from tasks.body.track import ReturnParams, SearchParams, refine_outward, return_pose
 
     cam = _camera(640, 480)
     r_true = np.zeros((J, 3), np.float32)
@@ -532,6 +532,7 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
                        iou=0.0, evaluations=evals, seconds=seconds)
 
     params = PoseFitParams(frame=1, energy=EnergyParams(fit_height=240), block_evals=8, sweeps=1)
+    choose = ReturnParams(fit=params, search=SearchParams(evals=0))
     for prev, outward, better in ((fit_of(r_wrong, 2), fit_of(r_near, 1, 2.0, 100), "outward"),
                                   (fit_of(r_near, 2), fit_of(r_wrong, 1, 2.0, 100), "prev")):
         en, x_prev = _frame_energy(rig, mask, cam, prev, params, None, None)
@@ -541,14 +542,61 @@ def test_the_return_pass_keeps_the_better_of_its_two_starts(rig):
         first = fit_pose(rig, mask, cam, prev, params)
         second = refine_outward(rig, mask, cam, prev, outward, params)
         assert second.energy <= en(x_out) + 1e-6 and second.evaluations > 100 and second.seconds >= 2.0
-        got = return_pose(first, second, ReturnParams(frame=1))
+        got = return_pose(rig, mask, cam, prev, first, second, choose)
         assert got.energy == min(first.energy, second.energy) <= e_start + 1e-6 and got.iou > 0.9
         assert got.evaluations == first.evaluations + second.evaluations and got.seconds >= 2.0
-    assert return_pose(first, first, ReturnParams(frame=1)).energy == first.energy  # a tie keeps the first
+    assert return_pose(rig, mask, cam, prev, first, first, choose).energy == first.energy  # a tie keeps the first
     with pytest.raises(InputError, match="outward candidate is the fit of frame 2, expected frame 1"):
-        return_pose(first, fit_of(r_near, 2), ReturnParams(frame=1))
+        return_pose(rig, mask, cam, prev, first, fit_of(r_near, 2), choose)
     with pytest.raises(InputError, match="start is the fit of frame 2, expected frame 1"):
         refine_outward(rig, mask, cam, prev, fit_of(r_near, 2), params)
+
+
+def test_the_joint_search_moves_every_parameter_together(rig):
+    """search_pose (CMA-ES over all free parameters) is deterministic, leaves numpy's global
+    random state alone and never moves a pinned parameter; return_pose runs it only below its
+    IoU threshold and keeps its choice unless the search ends lower, and on a start perturbed in
+    every joint at once, the search and the blocks end lower than the blocks alone."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, _frame_energy, _result, _steps, optimise_pose
+    from tasks.body.track import ReturnParams, SearchParams, return_pose, search_pose
+
+    cam = _camera(640, 480)
+    r_true = np.zeros((J, 3), np.float32)
+    r_true[INDEX["upperarm01.L"]] = (0, -0.6, 0)
+    r_true[INDEX["upperarm01.R"]] = (0, 0.5, 0)
+    r_true[INDEX["upperleg01.L"]] = (0.3, 0, 0)
+    mask = _truth_mask(rig, cam, 1, np.zeros(3), r_true)
+    params = PoseFitParams(frame=1, energy=EnergyParams(fit_height=240), block_evals=10, sweeps=1)
+    truth = PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r_true, frame=1, energy=0, e_s=0, e_t=0, e_i=0,
+                    iou=1.0, evaluations=0, seconds=0.0)
+    en, x_true = _frame_energy(rig, mask, cam, truth, params, None, None)
+    rng = np.random.default_rng(3)
+    x0 = x_true.copy()
+    x0[en.space.n_trans:] += rng.normal(0, 0.15, en.space.size - en.space.n_trans)
+    search = SearchParams(evals=600, sigma=1.0)
+    step = _steps(en.space, params)
+    np.random.seed(7)
+    state = np.random.get_state()[1].copy()
+    a = search_pose(en, x0, step, search)
+    assert np.array_equal(np.random.get_state()[1], state)
+    assert np.array_equal(a, search_pose(en, x0, step, search))
+    assert np.array_equal(search_pose(en, x0, step, SearchParams(evals=0)), x0)
+    en.fixed[en.space.size - 1] = float(x0[-1])  # a pinned parameter stays where it is
+    assert search_pose(en, x0, step, search)[-1] == x0[-1]
+    del en.fixed[en.space.size - 1]
+
+    blocks = optimise_pose(en, x0, params)
+    searched = optimise_pose(en, a, params)
+    assert en(searched) < en(blocks)
+
+    start = _result(en, x0, 1, 10, 1.0)  # as the return's choice of the frame
+    assert 0.2 < start.iou < 0.5
+    off = return_pose(rig, mask, cam, truth, start, start, ReturnParams(fit=params, search=SearchParams(evals=0)))
+    assert np.array_equal(off.rotvecs, start.rotvecs) and off.evaluations == 20
+    above = return_pose(rig, mask, cam, truth, start, start, ReturnParams(fit=params, search=SearchParams(evals=600, below_iou=0.2)))
+    assert np.array_equal(above.rotvecs, start.rotvecs) and above.evaluations == 20  # IoU above the threshold: no search
+    low = return_pose(rig, mask, cam, truth, start, start, ReturnParams(fit=params, search=SearchParams(evals=600, sigma=1.0)))
+    assert low.energy < start.energy and low.iou > start.iou and low.evaluations > 620 and low.seconds > 2.0
 
 
 def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):

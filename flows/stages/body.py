@@ -44,7 +44,7 @@ from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints
 from tasks.body.keypoints import Keypoints
 from tasks.body.retouch import POLISH, RefitParams, refit_pose
 from tasks.body.rig import Rig, RigParams
-from tasks.body.track import ReturnParams, SmoothPoseParams, refine_outward, return_pose, smooth_pose
+from tasks.body.track import ReturnParams, SearchParams, SmoothPoseParams, refine_outward, return_pose, smooth_pose
 from tasks.camera import Camera
 
 STAGE = "body"
@@ -273,7 +273,9 @@ def build(ctx: Context) -> bool:
                     second = ctx.add(Node(f"{pre}/outward/{f:06d}", refine_outward, STAGE,
                                           inputs={**common, "start": outward[f]}, params=fp, frame=f))
                     node = ctx.add(Node(f"{pre}/{f:06d}", return_pose, STAGE,
-                                        inputs={"neighbour": Out(first.id), "outward": Out(second.id)}, params=ReturnParams(frame=f), frame=f))
+                                        inputs={**common, "neighbour": Out(first.id), "outward": Out(second.id)},
+                                        params=ReturnParams(fit=fp, search=SearchParams(
+                                            evals=spec.search_evals, below_iou=spec.search_below_iou)), frame=f))
                     back = Out(node.id)
                     if f not in lead_in:
                         fits[f] = tracked[f] = back
