@@ -152,11 +152,12 @@ class BodySpec(_Model):
         "seconds a windowed return walks through beyond its window before reaching it (at most return_window_s; "
         "those frames are fitted twice more and dropped)"))
     search_evals: int = Field(default=1500, ge=0, description=(
-        "on the return pass, where a frame's outward fit has a silhouette IoU under search_below_iou, a joint search of "
-        "all its pose parameters (CMA-ES, this many energy evaluations, tasks/body/track.py search_pose) before the "
-        "blocks refine it again: the coordinated moves no block makes alone; 0: off"))
-    search_below_iou: float = Field(default=0.9, ge=0, le=1, description=(
-        "the outward fit's IoU (at the fitting resolution) under which the return pass searches; 1: every frame"))
+        "on the return pass, where the fit it chose for a frame has a silhouette IoU under search_below_iou, a joint "
+        "search of all the pose's parameters (CMA-ES, this many energy evaluations; tasks/body/track.py search_pose) "
+        "before the blocks refine it again: the coordinated moves no block makes alone; 0: off"))
+    search_below_iou: float = Field(default=0.95, ge=0, le=1, description=(
+        "the IoU (at the fitting resolution) of the return's choice under which it searches (yoga: 0.9 gave IoU "
+        "0.912, MPJPE 64.0 mm; 0.95 gave 0.920, 61.7 mm, with 1.3x the evaluations); 1: every frame"))
     smooth_s: float = Field(default=0.12, ge=0, description=(
         "half-width [s] of a triangular temporal filter over the automatic track's pose parameters (tasks/body/track.py "
         "smooth_pose; 0.12 s is weights 1, 2, 3, 2, 1 at 25 fps): the return pass's corrections jump, and the garment "

@@ -47,7 +47,7 @@ class SearchParams(TaskParams):
     evals: int = Field(default=1500, ge=0, description="CMA-ES evaluations of the energy; 0: no search")
     sigma: float = Field(default=0.3, gt=0, description=(
         "CMA-ES' initial spread, in simplex steps (0.3: 2 degrees per rotation parameter, 1.2 cm of translation)"))
-    below_iou: float = Field(default=0.9, ge=0, le=1, description=(
+    below_iou: float = Field(default=0.95, ge=0, le=1, description=(
         "search only where the start's silhouette IoU (at the fitting resolution) is below this; 1: every frame"))
     seed: int = Field(default=0, ge=0, description="CMA-ES' random seed (the search is deterministic)")
 
@@ -124,11 +124,11 @@ def return_pose(rig: Rig, mask: np.ndarray, camera: Camera, prev: PoseFit, neigh
 
     Where the choice's silhouette IoU is below `params.search.below_iou`, `search_pose`
     searches every parameter together from it, the blocks refine from where it leads, and
-    the lower energy is kept; the next frame of the walk starts from the result. Offline on 8
-    of yoga's worst return fits (IoU 0.78-0.90): IoU +0.023 on average (frame 200: 0.78 ->
-    0.83, 110: 0.84 -> 0.89, 170: 0.89 -> 0.92), about 3 s more per frame searched; from the
-    outward fit instead of the choice, the neighbour's fit stayed the lower in 166 of the 181
-    frames searched.
+    the lower energy is kept; the next frame of the walk starts from the result. On yoga
+    (then the temporal filter): silhouette IoU 0.903 -> 0.920 (min 0.75 -> 0.79), MPJPE 69.6
+    -> 61.7 mm, PA-MPJPE 37.8 -> 30.9 mm, searching below IoU 0.95 (0.9: 0.912, 64.0 mm,
+    35.7 mm); searched from the outward fit instead of the choice, 0.906: the neighbour's fit
+    stayed the lower in 166 of the 181 frames searched.
 
     `seconds` and `evaluations` of the result count every fit of the frame. mask: (H, W) bool."""
     fp = params.fit
