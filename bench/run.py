@@ -689,6 +689,9 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
 
     seq, key = bench_sequence(name)
     out: dict[str, float] = {}
+    if store_root is not None and store_root.exists() and any(store_root.iterdir()):
+        raise SystemExit(f"bench augment: --store {store_root} must be empty or new (the run is timed from an empty store); "
+                         f"it holds {sum(1 for _ in store_root.iterdir())} entries")
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
         store.check_writable()
@@ -750,7 +753,8 @@ def main() -> None:
                          "rendered on one core), augment (the whole pipeline from an empty store, then one pose edit)")
     ap.add_argument("--store", type=Path, default=None,
                     help="store for the whole-sequence segment and marker-training benches (kept, so its renders are "
-                         "reused; default: a temporary one, rendering first)")
+                         "reused; default: a temporary one, rendering first); for augment it must be empty or new, "
+                         "and is kept afterwards for `reclothe eval --store`")
     a = ap.parse_args()
     only = set(a.only.split(","))
     frames, overhead_frames = (30, 4) if a.quick else (300, 40)
@@ -779,7 +783,7 @@ def main() -> None:
     if "cloth" in only:
         results.update(bench_cloth(4 if a.quick else 10))
     if "augment" in only:
-        results.update(bench_augment("yoga-small" if a.quick else "yoga", None, a.workers))
+        results.update(bench_augment("yoga-small" if a.quick else "yoga", a.store, a.workers))
     results.update(machine())
     results["date"] = time.strftime("%Y-%m-%d")
     a.output.write_text(json.dumps(dict(sorted(results.items())), indent=2) + "\n")
