@@ -689,9 +689,6 @@ def bench_augment(name: str, store_root: Path | None, workers: int) -> dict[str,
 
     seq, key = bench_sequence(name)
     out: dict[str, float] = {}
-    if store_root is not None and store_root.exists() and any(store_root.iterdir()):
-        raise SystemExit(f"bench augment: --store {store_root} must be empty or new (the run is timed from an empty store); "
-                         f"it holds {sum(1 for _ in store_root.iterdir())} entries")
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(store_root or Path(tmp) / "store")
         store.check_writable()
@@ -757,6 +754,14 @@ def main() -> None:
                          "and is kept afterwards for `reclothe eval --store`")
     a = ap.parse_args()
     only = set(a.only.split(","))
+    if "augment" in only and a.store is not None:  # checked before any bench runs, not after hours of them
+        fillers = sorted(only & {"segment", "markers_train", "body_sequence"})
+        if fillers:
+            raise SystemExit(f"bench: --store {a.store} cannot serve augment (timed from an empty store) and {', '.join(fillers)} "
+                             f"(which fill it first) in one run; run augment with --only augment")
+        if a.store.exists() and any(a.store.iterdir()):
+            raise SystemExit(f"bench augment: --store {a.store} must be empty or new (the run is timed from an empty store); "
+                             f"it holds {sum(1 for _ in a.store.iterdir())} entries")
     frames, overhead_frames = (30, 4) if a.quick else (300, 40)
     results = json.loads(a.output.read_text()) if a.output.exists() else {}
     if "engine" in only:
