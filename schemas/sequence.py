@@ -167,6 +167,11 @@ class BodySpec(_Model):
         "frames, which are filtered whole); where the filtered pose costs more it moves only part of the way. 1 (the "
         "default): the plain filter. 0.01 fits walk's swinging legs better (IoU 0.878 -> 0.897) but leaves the garment "
         "jumps to take for explosions (yoga's T-shirt: one explosion, one frame flagged; tasks/body/track.py)"))
+    realign_evals: int = Field(default=24, ge=0, description=(
+        "after the filter, each filtered pose refitted to its frame: one sweep of the blocks at this many energy "
+        "evaluations each, no joint moving more than realign_move_m from the filtered pose (tasks/body/realign.py; "
+        "walk: IoU 0.883 -> 0.900, none under 0.8; yoga 0.920 -> 0.922); 0: the filtered track as it is"))
+    realign_move_m: float = Field(default=0.05, gt=0, description="[m] the most the realignment may move any joint from the filtered pose")
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
         "linearly less with distance (tasks/body/retouch.py); the frames further away keep the automatic track"))

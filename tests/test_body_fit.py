@@ -645,6 +645,45 @@ def test_smoothing_averages_the_window_and_keeps_a_still_pose(rig):
         SmoothPoseParams(fit=PoseFitParams(frame=2), weights=(1.0, 1.0))
 
 
+def test_realigning_brings_a_filtered_pose_back_onto_its_silhouette_within_its_bound(rig):
+    """realign_pose: a filtered pose whose arm the mean moved off the silhouette is refitted onto
+    it (IoU up, energy down); held within move_m of the filtered pose per joint, it moves only
+    that far (or part of the way); a pose on its silhouette stays where it is."""
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams
+    from tasks.body.realign import RealignParams, realign_pose
+    from tasks.body.silhouette import iou
+
+    cam = _camera(640, 480)
+    r0 = np.zeros((J, 3), np.float32)
+    mask = _truth_mask(rig, cam, 2, np.zeros(3), r0)
+    off = r0.copy()
+    off[INDEX["upperarm01.L"]] = (0, -0.3, 0)  # the arm raised ~17 degrees off the silhouette
+
+    def fit_of(r):
+        return PoseFit(root_translation=np.zeros(3, np.float32), rotvecs=r, frame=2, energy=0, e_s=0, e_t=0, e_i=0,
+                       iou=0.0, evaluations=10, seconds=1.0)
+
+    fp = PoseFitParams(frame=2, energy=EnergyParams(fit_height=240))
+    params = RealignParams(fit=fp, evals=24, move_m=0.5)
+    on = realign_pose(rig, mask, cam, fit_of(r0), params)
+    assert on.iou > 0.95 and np.abs(on.rotvecs - r0).max() < 0.05
+    assert on.evaluations > 10 and on.seconds >= 1.0  # the filtered fit's work added
+    from tasks.body.fit import _frame_energy
+    en, x_off = _frame_energy(rig, mask, cam, fit_of(off), fp, None, None)
+    e_before, *_, sil = en.terms(x_off)
+    iou_before = iou(sil, en.target.mask)
+    back = realign_pose(rig, mask, cam, fit_of(off), params)
+    assert back.iou > iou_before + 0.01 and back.energy < e_before
+    arm = np.linalg.norm(back.rotvecs[INDEX["upperarm01.L"]] - off[INDEX["upperarm01.L"]])
+    assert arm > 0.1  # it moved the arm most of the way back
+    # within 2 cm of the filtered pose: the hand may move only that far
+    start = en.pose(x_off)[3].joints  # both stood on the floor as the energy stands its poses
+    held = realign_pose(rig, mask, cam, fit_of(off), params.model_copy(update={"move_m": 0.02}))
+    moved = np.linalg.norm(en.pose(en.space.from_pose(held.root_translation, held.rotvecs))[3].joints - start, axis=1)
+    assert moved.max() <= 0.02 + 1e-6
+    assert held.iou <= back.iou + 1e-6
+
+
 def test_a_guide_keyframe_pins_its_joint(rig):
     from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams, fit_pose
 
@@ -960,13 +999,21 @@ def test_truth_initialised_upper_bound_and_thesis_optimiser_are_selectable(tmp_p
     (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("keypoints: false", "keypoints: false, return_pass: false"))
     ctx, _ = plan(sequences.load("u", d), store)
     assert not [n for n in ctx.graph.nodes if n.startswith("body/return")]
+    # the filtered pose realigned with its frame (realign_evals; 0: the filtered pose as it is)
+    assert ctx.outputs["body"]["fits"][1].node == "body/realign/000001"
+    assert ctx.graph.nodes["body/realign/000001"].inputs["fit"].node == "body/smooth/000001"
+    assert ctx.graph.nodes["body/realign/000001"].params.evals == 24
+    assert "body/realign/000000" not in ctx.graph.nodes  # the initial pose is kept
+    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("return_pass: false", "return_pass: false, realign_evals: 0"))
+    ctx, _ = plan(sequences.load("u", d), store)
     assert ctx.outputs["body"]["fits"][1].node == "body/smooth/000001"
+    assert not [n for n in ctx.graph.nodes if n.startswith("body/realign")]
     # at 25 fps the track is filtered over 0.12 s (weights 1, 2, 3, 2, 1), the window clipped at the ends
     sm = ctx.graph.nodes["body/smooth/000001"]
     assert sm.params.weights == (1, 2, 3, 2, 1) and [w.node for w in sm.inputs["window"]] == [
         "body/pose/000000", "body/pose/000000", "body/pose/000001", "body/pose/000002", "body/pose/000002"]
     assert "body/smooth/000000" not in ctx.graph.nodes  # the initial pose is kept
-    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("return_pass: false", "return_pass: false, smooth_s: 0"))
+    (d / "u.yaml").write_text((d / "u.yaml").read_text().replace("realign_evals: 0", "realign_evals: 0, smooth_s: 0"))
     ctx, _ = plan(sequences.load("u", d), store)
     assert not [n for n in ctx.graph.nodes if n.startswith("body/smooth")]
     assert ctx.outputs["body"]["fits"][1].node == "body/pose/000001"

@@ -2,7 +2,8 @@
 chains from every initial pose, forward and backward, each walked again towards its initial pose
 in windows that start from the way out just beyond them (tasks/body/track.py, `return_walks`,
 BodySpec.return_pass, return_window_s) -> the track filtered over time (`smooth_pose`,
-BodySpec.smooth_s) -> the frames near a per-joint keyframe refitted towards it
+BodySpec.smooth_s) -> each filtered pose realigned with its frame, held near it (tasks/body/realign.py,
+BodySpec.realign_evals) -> the frames near a per-joint keyframe refitted towards it
 (tasks/body/retouch.py)."""
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from tasks.body.fit import (
 )
 from tasks.body.detector import DetectorConfig, KeypointParams, detect_keypoints, load_pose_detector
 from tasks.body.keypoints import Keypoints
+from tasks.body.realign import RealignParams, realign_pose
 from tasks.body.retouch import POLISH, RefitParams, refit_pose
 from tasks.body.rig import Rig, RigParams
 from tasks.body.track import ReturnParams, SearchParams, SmoothPoseParams, refine_outward, return_pose, smooth_pose
@@ -296,6 +298,14 @@ def build(ctx: Context) -> bool:
                                         max_iou_loss=spec.smooth_iou_loss), frame=f,
             ))
             fits[f] = tracked[f] = Out(node.id)
+            if spec.realign_evals > 0:  # the filtered pose refitted to the frame, held near it
+                node = ctx.add(Node(
+                    f"body/realign/{f:06d}", realign_pose, STAGE,
+                    inputs={"rig": Out(rig.id), "mask": masks[f], "camera": camera, "fit": fits[f], **kp(f)},
+                    params=RealignParams(fit=PoseFitParams(frame=f, energy=energy, method=method), evals=spec.realign_evals,
+                                         move_m=spec.realign_move_m), frame=f,
+                ))
+                fits[f] = tracked[f] = Out(node.id)
     for f, g in sorted(steers.items()):  # every keyframe's frames are tracked by now
         if f not in carried:
             fits[f] = refit(f, tracked[f], tracked[g], g)
