@@ -170,7 +170,7 @@ class BodySpec(_Model):
     realign_evals: int = Field(default=24, ge=0, description=(
         "after the filter, each filtered pose refitted to its frame: one sweep of the blocks at this many energy "
         "evaluations each, no joint moving more than realign_move_m from the filtered pose (tasks/body/realign.py; "
-        "walk: IoU 0.883 -> 0.900, none under 0.8; yoga 0.920 -> 0.922); 0: the filtered track as it is"))
+        "walk: IoU 0.883 -> 0.900, none under 0.8; yoga 0.920 -> 0.923); 0: the filtered track as it is"))
     realign_move_m: float = Field(default=0.05, gt=0, description="[m] the most the realignment may move any joint from the filtered pose")
     guide_span_s: float = Field(default=0.5, ge=0, description=(
         "a per-joint pose keyframe steers the frames this many seconds on either side of it towards its joints, "
@@ -181,6 +181,8 @@ class BodySpec(_Model):
         if self.return_window_s > 0 and self.return_lead_s > self.return_window_s:
             raise ValueError(f"return_lead_s ({self.return_lead_s}) must be at most return_window_s "
                              f"({self.return_window_s}): a walk's lead-in lies in the next window")
+        if 0 < self.realign_evals < 4:
+            raise ValueError(f"realign_evals must be 0 (off) or at least 4 (a block's simplex), got {self.realign_evals}")
         return self
 
 

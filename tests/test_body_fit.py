@@ -1068,6 +1068,10 @@ def test_a_windowed_return_pass_walks_each_window_from_the_way_out_beyond_it(tmp
     # a lead-in longer than the window is refused, naming both settings
     with pytest.raises(pydantic.ValidationError, match="return_lead_s.*return_window_s"):
         BodySpec(return_window_s=1.0, return_lead_s=2.0)
+    # a realignment of fewer evaluations than a block's simplex needs is refused, naming the setting
+    with pytest.raises(pydantic.ValidationError, match="realign_evals must be 0 .* got 2"):
+        BodySpec(realign_evals=2)
+    assert BodySpec(realign_evals=0).realign_evals == 0
 
 
 def test_footage_without_a_floor_stands_the_body_up_in_front_of_the_camera(body):
