@@ -41,7 +41,7 @@ class RealignParams(TaskParams):
 
 @task(version=1)
 def realign_pose(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, params: RealignParams,
-               keypoints: Keypoints | None = None) -> PoseFit:
+                 keypoints: Keypoints | None = None) -> PoseFit:
     """Frame `params.fit.frame`'s filtered pose `fit` refitted to its silhouette (mask: (H, W)
     bool) and keypoints, held within `params.move_m` [m] of it per joint. The result's energy
     is E_pose with the filtered pose as the smoothing reference; `evaluations` and `seconds`
