@@ -1141,3 +1141,47 @@ def test_kernel_poser_matches_numpy(rig):
         _, _, _, posed = en.pose(y)
         assert e_s == float((en.target.silhouette(posed.proxy, rig.proxy_faces) != en.target.mask).sum())
         assert abs(e_i - poser.penetration(posed).sum()) < 1e-12
+
+
+def test_held_part_gives_the_whole_evaluation_to_the_bit(rig, monkeypatch):
+    """While one block's part of the body is held (`PoseEnergy.hold`), an evaluation that moves
+    only that part gives the same E, E_s, E_t, E_i and silhouette to the bit as posing the whole
+    body; a pose that moves anything else, or lifts the body off the floor differently, is posed
+    whole and still agrees; the root holds nothing; and a block fit ends where it ends whole."""
+    import tasks.body.fit as F
+    from tasks.body.fit import EnergyParams, PoseEnergy, PoseFitParams, Target
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera()
+    poser = Poser(rig)
+    space = make_space(rig.heads, True)
+    rng = np.random.default_rng(11)
+    x0 = space.from_pose(np.zeros(3), np.zeros((J, 3)))
+    x0[space.n_trans:] += rng.normal(0, 0.1, space.size - space.n_trans)
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), np.zeros((J, 3)))
+    whole = PoseEnergy(rig, poser, space, Target(mask, cam, 0, cam.height), EnergyParams(), x0.copy())
+    held = PoseEnergy(rig, poser, space, Target(mask, cam, 0, cam.height), EnergyParams(), x0.copy())
+    assert not held.hold(x0, space.blocks["root"])  # the root moves everything
+    n_held = n_whole = 0
+    for block in ("arm.L", "leg.R"):
+        idx = np.asarray(space.blocks[block])
+        assert held.hold(x0, idx)
+        for k in range(40):
+            y = x0.copy()
+            if k % 10 == 9:  # another block moves too: posed whole
+                y[np.asarray(space.blocks["torso"])] += 0.05
+            y[idx] += rng.normal(0, 0.3, len(idx))
+            a, b = whole.terms(y), held.terms(y)
+            assert a[:4] == b[:4], (block, k)
+            assert np.array_equal(a[4], b[4]), (block, k)
+            n_held += held.kernel._last_held
+            n_whole += not held.kernel._last_held
+        held.release()
+    assert n_held > 20 and n_whole >= 8  # both paths ran: the held part and the fallback (other blocks, the floor)
+    # a whole fit by blocks: the same parameters whether parts are held or not
+    params = PoseFitParams(frame=0, sweeps=1, block_evals=12, probe_rad=0.0, straighten=False, reach=False, hinge=False)
+    got = F.optimise_pose(held, x0, params)
+    monkeypatch.setattr(PoseEnergy, "hold", lambda self, x, idx: False)
+    want = F.optimise_pose(whole, x0, params)
+    assert np.array_equal(got, want)

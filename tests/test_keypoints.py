@@ -346,3 +346,49 @@ def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
     kp = [energy(1.0, (a, -a)) - energy(0.0, (a, -a)) for a in (0.0, 0.5, 1.0)]
     assert kp[0] < 1.0, kp  # [px²]: the landmarks sit on the true joints
     assert 20.0 < kp[1] < kp[2], kp
+
+
+def test_pose_terms_kernel_matches_the_numpy_terms(rig):
+    """The pose energy's one-launch terms (tasks/body/kernels.py PoseTerms) against the numpy
+    functions they stand for - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean and each foot's
+    height and centre - over random poses, to 1e-12 relative, with every term non-zero in some."""
+    from tasks.body.fit import EnergyParams, PoseEnergy, Target, foot_state, reach_excess
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera()
+    t0, r0 = np.zeros(3), np.zeros((J, 3))
+    kp = _landmarks(rig, cam, 0, t0, r0)
+    uv, vis = kp.uv.copy(), kp.visibility.copy()
+    for side in ("left", "right"):  # the hands: index and pinky beside the wrist
+        w = uv[LANDMARKS.index(f"{side}_wrist")]
+        for m, off in (("index", (6.0, 9.0)), ("pinky", (-4.0, 11.0))):
+            uv[LANDMARKS.index(f"{side}_{m}")] = w + off
+            vis[LANDMARKS.index(f"{side}_{m}")] = 0.9
+    world = kp.world.copy()  # a wrist and a knee clearly in front of, behind the hips: E_depth orders them
+    world[LANDMARKS.index("left_wrist"), 2] -= 0.4
+    world[LANDMARKS.index("right_knee"), 2] += 0.3
+    kp = Keypoints(uv=uv, visibility=vis, world=world, found=True, frame=0, width=kp.width, height=kp.height)
+    space = make_space(rig.heads, True)
+    x0 = space.from_pose(t0, r0)
+    en = PoseEnergy(rig, Poser(rig), space, Target(_truth_mask(rig, cam, 0, t0, r0), cam, 0, cam.height, kp, EnergyParams()),
+                    EnergyParams(), x0.copy())
+    kt, view = en.target.keypoints, en.target.view
+    assert kt.turn_lines and kt.lean is not None and len(kt.depth_idx) and kt.hand_conf.all()
+    rng = np.random.default_rng(3)
+    seen = np.zeros(12, bool)
+    for _ in range(40):
+        x = x0 + rng.normal(0, 0.3, len(x0))
+        en.terms(x)
+        got = en.extras().copy()
+        k = en.kernel
+        t, r = space.to_pose(x, 0.0)
+        juv, z = view.project(k.joints)
+        huv, _ = view.project(k.joints[en.hands] + np.einsum("hab,hb->ha", k.rot[en.hands], en.hand_offset))
+        camj = k.joints @ view.R.T + view.t
+        height, centre = foot_state(k.proxy, en.feet)
+        want = np.r_[reach_excess(en.poser.heads, t, r, k.joints, en.p.reach_behind, k.rot), kt.reprojection(juv),
+                     kt.depth_order(z), kt.hands(huv), kt.turn(camj), kt.lean_off(camj), height, centre.ravel()]
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12), np.abs(got - want).max()
+        seen |= np.abs(want) > 1e-6
+    assert seen.all()

@@ -59,9 +59,9 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
-from tasks.body.keypoints import HAND_LANDMARKS, Keypoints, KeypointTerms
+from tasks.body.keypoints import _HIP_JOINTS, _SHOULDER_JOINTS, HAND_LANDMARKS, Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
-from tasks.body.kernels import KernelPoser
+from tasks.body.kernels import KernelPoser, PoseTerms
 from tasks.body.rig import Posed, Poser, Rig, RigParams, build_rig, surface_normals
 from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
@@ -362,7 +362,10 @@ def foot_state(proxy: np.ndarray, feet: tuple[np.ndarray, np.ndarray]) -> tuple[
     foot's lowest vertex above the floor (z = 0) and centre (2, 2) [m], the centroid of its
     vertices in the floor plane - the point the synthetic routines keep still (tasks/synth/stance.py)."""
     height = np.array([proxy[m, 2].min() for m in feet])
-    centre = np.stack([proxy[m, :2].mean(axis=0) for m in feet])
+    centre = np.empty((len(feet), 2))
+    for k, m in enumerate(feet):
+        c = proxy[m, :2]
+        centre[k] = c.sum(axis=0) / len(c)  # the mean
     return height, centre
 
 
@@ -413,6 +416,9 @@ class PoseEnergy:
         self.t_weight = w
         # the posing, projection, fill and capsule test of `terms` in warp kernels
         self.kernel = KernelPoser(poser, space.floor, target.rasteriser(rig.proxy_faces, len(poser.proxy_rest)), target.view)
+        # and the terms over the joints and feet, in one more
+        self.extras = PoseTerms(self.kernel, target.view, _CHEST, _ARMS, params.reach_behind, target.keypoints,
+                                self.hand_offset, self.hands, _HIP_JOINTS, _SHOULDER_JOINTS, self.feet)
 
     def anchor(self, fit: PoseFit) -> FootAnchors:
         """Anchor E_contact at the feet of `fit`, the previous frame's pose (stood on the floor
@@ -455,8 +461,8 @@ class PoseEnergy:
             t = t + [0, 0, lift]
         posed = Posed(joints=k.joints, proxy=k.proxy, cap_p0=k.cap_p0, cap_p1=k.cap_p1, rot=k.rot)
         sil = k.fill()
-        # the kernels' own rasteriser: another mesh's `silhouette` call may have replaced the target's since
-        e_s, (sx, sy, sw, sh) = self.target.last_mismatch(k.raster)
+        # the kernels' own fill: another mesh's `silhouette` call may have replaced the target's since
+        e_s, (sx, sy, sw, sh) = self.target.last_mismatch(k.filled)
         e_s = float(e_s)
         e_t = 0.0
         if self.x_ref is not None and self.p.beta > 0:
@@ -464,29 +470,48 @@ class PoseEnergy:
         e_i = k.penetration() if self.p.gamma > 0 else 0.0
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
+        # reach_excess, the KeypointTerms and foot_state of this pose, in one kernel (tasks/body/kernels.py)
+        ex = self.extras()
         if self.p.reach_weight > 0:
-            e += self.p.reach_weight * reach_excess(self.poser.heads, t, r, posed.joints, self.p.reach_behind, posed.rot)
+            e += self.p.reach_weight * float(ex[0])
         kt = self.target.keypoints
         if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0
                                or self.p.lean_weight > 0 or self.p.hand_weight > 0):
-            uv, z = self.target.view.project(posed.joints)
-            e += self.p.keypoint_weight * kt.reprojection(uv) + self.p.depth_weight * kt.depth_order(z)
+            e += self.p.keypoint_weight * float(ex[1]) + self.p.depth_weight * float(ex[2])
             if self.p.hand_weight > 0 and kt.hand_conf.any():
-                w = self.hands
-                hands_uv, _ = self.target.view.project(posed.joints[w] + np.einsum("hab,hb->ha", posed.rot[w], self.hand_offset))
-                e += self.p.hand_weight * kt.hands(hands_uv)
+                e += self.p.hand_weight * float(ex[3])
             if self.p.turn_weight > 0 or self.p.lean_weight > 0:
-                cam = posed.joints @ self.target.view.R.T + self.target.view.t
-                e += self.p.turn_weight * kt.turn(cam) + self.p.lean_weight * kt.lean_off(cam)
+                e += self.p.turn_weight * float(ex[4]) + self.p.lean_weight * float(ex[5])
         if self.space.floor and self.p.balance_weight > 0:
             e += self.p.balance_weight * balance_excess(posed.proxy, self.p.contact_m, self.p.balance_margin)
         if self.anchors is not None and self.space.floor and self.p.contact_weight > 0:
-            height, centre = foot_state(posed.proxy, self.feet)
-            e += self.p.contact_weight * contact_slide(height, centre, self.anchors, self.p.contact_m, self.p.contact_cap)
+            e += self.p.contact_weight * contact_slide(ex[6:8], ex[8:12].reshape(2, 2), self.anchors, self.p.contact_m,
+                                                       self.p.contact_cap)
         if self.p.extent_weight > 0:
             bx, by, bw, bh = self.target.box
             e += self.p.extent_weight * (abs(sx - bx) + abs(sy - by) + abs(sx + sw - bx - bw) + abs(sy + sh - by - bh))
         return e, e_s, e_t, e_i, sil
+
+    def hold(self, x: np.ndarray, idx) -> bool:
+        """Until `release`, evaluate poses that differ from x only in the parameters `idx` by
+        posing, filling and testing only the part of the body those move (`KernelPoser.hold`:
+        the same energies to the bit, in about half the time for a limb). Returns whether
+        anything is held (not where the parameters move the root)."""
+        x = self._pinned(x)
+        t, r = self.space.to_pose(x, 0.0)
+        moving = np.zeros(len(r), bool)
+        for i in np.asarray(idx, int).ravel():
+            y = x.copy()
+            y[i] += 0.1
+            t2, r2 = self.space.to_pose(self._pinned(y), 0.0)
+            if not np.array_equal(t2, t):
+                return False
+            moving |= np.any(r2 != r, axis=1)
+        return self.kernel.hold(t, r, moving)
+
+    def release(self) -> None:
+        """Evaluate every pose whole again (`hold`)."""
+        self.kernel.release()
 
     def __call__(self, x: np.ndarray) -> float:
         key = np.asarray(x, np.float64).tobytes()
@@ -573,14 +598,18 @@ def optimise_pose(energy: PoseEnergy, x0: np.ndarray, params: PoseFitParams, fre
                 y = straight_reach(space, energy.poser.heads, x, name)[idx]
                 if all(not np.allclose(y, s0) for s0 in starts):
                     starts.append(y)
-            if params.probe_rad > 0 and sweep == 0:
-                starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx, params.probe_rounds) for y0 in starts]
-            best = None
-            for y0 in starts:
-                y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))
-                e = sub(y)
-                if best is None or e < best[0]:
-                    best = (e, y)
+            energy.hold(base, idx)  # only this block's part of the body moves from here
+            try:
+                if params.probe_rad > 0 and sweep == 0:
+                    starts = [_probe(sub, y0, params.probe_rad, space.n_trans, idx, params.probe_rounds) for y0 in starts]
+                best = None
+                for y0 in starts:
+                    y = _nelder_mead(sub, y0, steps[idx], maxfev=params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))
+                    e = sub(y)
+                    if best is None or e < best[0]:
+                        best = (e, y)
+            finally:
+                energy.release()
             x[idx] = best[1]
         if params.hinge:
             x = _hip_hinge(energy, x, free, steps, params.block_evals if sweep == 0 else max(4, int(params.block_evals * params.polish)))

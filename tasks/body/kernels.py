@@ -14,6 +14,8 @@ a rotation vector is Rodrigues' formula instead of scipy's quaternions, so poses
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from schemas.errors import InputError
@@ -23,7 +25,8 @@ _KERNELS = None
 
 
 def _kernels():
-    """(fk, skin, lift_project, penetrate), compiled on first use (cached under ~/.cache/warp)."""
+    """(fk, skin, lift_project, penetrate) and the held part's (skin_some, lift_project_some,
+    deepest_of, penetrate_held) and the terms' (extras), compiled on first use (cached under ~/.cache/warp)."""
     global _KERNELS
     if _KERNELS is None:
         import warp as wp
@@ -129,8 +132,232 @@ def _kernels():
             if deepest > wp.float64(0.0):
                 wp.atomic_add(pen, 0, deepest)
 
-        _KERNELS = (fk, skin, lift_project, penetrate)
+        # the held part's kernels (KernelPoser.hold): the same arithmetic over a subset of the
+        # vertices or capsules, so that a held evaluation gives the whole one's numbers to the bit
+
+        @wp.kernel
+        def skin_some(rest: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.int32), joint: wp.array(dtype=wp.int32),
+                      weight: wp.array(dtype=wp.float64), GR: wp.array(dtype=wp.mat33d), Gt: wp.array(dtype=wp.vec3d),
+                      which: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64)):
+            i = which[wp.tid()]
+            x = rest[i]
+            y = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+            for k in range(start[i], start[i + 1]):
+                j = joint[k]
+                y = y + weight[k] * (GR[j] * x + Gt[j])
+            out[i] = y
+            wp.atomic_min(zmin, 0, y[2])
+
+        @wp.kernel
+        def lift_project_some(points: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64), floor: int,
+                              R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, clamp_lo: float, clamp_hi: float,
+                              which: wp.array(dtype=wp.int32), uv: wp.array(dtype=wp.vec2)):
+            i = which[wp.tid()]
+            p = points[i]
+            if floor != 0:
+                p = wp.vec3d(p[0], p[1], p[2] - zmin[0])
+                points[i] = p
+            cam = R * p + t
+            z = wp.max(cam[2], wp.float64(1.0e-6))
+            q = K * cam
+            u = wp.float32(q[0] / z)
+            v = wp.float32(q[1] / z)
+            uv[i] = wp.vec2(wp.clamp(u, clamp_lo, clamp_hi), wp.clamp(v, clamp_lo, clamp_hi))
+
+        @wp.func
+        def depth_in(x: wp.vec3d, a: wp.vec3d, b: wp.vec3d, r: wp.float64, r2: wp.float64, deepest: wp.float64) -> wp.float64:
+            # `penetrate`'s test of one capsule, as there
+            if r2 < wp.float64(0.0):
+                return deepest
+            m = x - (a + b) * wp.float64(0.5)
+            if wp.dot(m, m) >= r2:
+                return deepest
+            ab = b - a
+            s = wp.clamp(wp.dot(x - a, ab) / wp.max(wp.dot(ab, ab), wp.float64(1.0e-12)), wp.float64(0.0), wp.float64(1.0))
+            d = r - wp.length(x - (a + s * ab))
+            return wp.max(deepest, d)
+
+        @wp.kernel
+        def deepest_of(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),
+                       radius: wp.array(dtype=wp.float64), reach2: wp.array(dtype=wp.float64, ndim=2),
+                       caps: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.float64)):
+            # each vertex's deepest over the capsules `caps` (0 outside them all)
+            i = wp.tid()
+            x = points[i]
+            deepest = wp.float64(0.0)
+            for k in range(caps.shape[0]):
+                c = caps[k]
+                deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
+            out[i] = deepest
+
+        @wp.kernel
+        def penetrate_held(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),
+                           radius: wp.array(dtype=wp.float64), reach2: wp.array(dtype=wp.float64, ndim=2),
+                           moving: wp.array(dtype=wp.int32), held: wp.array(dtype=wp.float64),
+                           caps: wp.array(dtype=wp.int32), pen: wp.array(dtype=wp.float64)):
+            # `penetrate` with a held vertex's deepest over the held capsules already known
+            i = wp.tid()
+            x = points[i]
+            deepest = wp.float64(0.0)
+            if moving[i] != 0:
+                for c in range(p0.shape[0]):
+                    deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
+            else:
+                deepest = held[i]
+                for k in range(caps.shape[0]):
+                    c = caps[k]
+                    deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
+            if deepest > wp.float64(0.0):
+                wp.atomic_add(pen, 0, deepest)
+
+        @wp.func
+        def pixel(p: wp.vec3d, R: wp.mat33d, t: wp.vec3d, K: wp.mat33d) -> wp.vec2d:
+            # FitView.project of one point
+            q = K * (R * p + t)
+            z = wp.max((R * p + t)[2], wp.float64(1.0e-6))
+            return wp.vec2d(q[0] / z, q[1] / z)
+
+        @wp.func
+        def robust(uv: wp.vec2d, want: wp.vec2d, conf: wp.float64, s2: wp.float64) -> wp.float64:
+            # one landmark of E_kp / E_hand: conf s² d² / (d² + s²)
+            d = uv - want
+            d2 = wp.dot(d, d)
+            return conf * s2 * d2 / (d2 + s2)
+
+        @wp.func
+        def cosine(d: wp.vec2d, want: wp.vec2d) -> wp.float64:
+            n = wp.sqrt(d[0] * d[0] + d[1] * d[1])
+            if n > wp.float64(1.0e-9):
+                return wp.dot(d, want) / n
+            return wp.float64(0.0)
+
+        @wp.kernel
+        def extras(joints: wp.array(dtype=wp.vec3d), rot: wp.array(dtype=wp.mat33d), proxy: wp.array(dtype=wp.vec3d),
+                   R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, chest: int, arms: wp.array(dtype=wp.int32, ndim=2),
+                   behind: wp.float64, kpj: wp.array(dtype=wp.int32), kpuv: wp.array(dtype=wp.vec2d),
+                   kpconf: wp.array(dtype=wp.float64), s2: wp.float64, didx: wp.array(dtype=wp.int32),
+                   dneed: wp.array(dtype=wp.float64), dsign: wp.array(dtype=wp.float64), pairs: wp.array(dtype=wp.int32, ndim=2),
+                   hoff: wp.array(dtype=wp.vec3d), huv: wp.array(dtype=wp.vec2d), hconf: wp.array(dtype=wp.float64),
+                   tlines: wp.array(dtype=wp.int32, ndim=2), twant: wp.array(dtype=wp.vec2d), tconf: wp.array(dtype=wp.float64),
+                   lean: wp.vec3d, fstart: wp.array(dtype=wp.int32), fverts: wp.array(dtype=wp.int32),
+                   out: wp.array(dtype=wp.float64)):
+            # one thread: the pose energy's terms over the joints and feet (PoseTerms)
+            back = wp.vec3d(rot[chest][0, 1], rot[chest][1, 1], rot[chest][2, 1])
+            reach = wp.float64(0.0)
+            for a in range(arms.shape[0]):
+                for e in range(1, 3):
+                    d = joints[arms[a, e]] - joints[arms[a, 0]]
+                    b = wp.dot(d, back) / wp.max(wp.length(d), wp.float64(1.0e-9))
+                    reach += wp.max(b - behind, wp.float64(0.0))
+            out[0] = reach
+            kp = wp.float64(0.0)
+            for k in range(kpj.shape[0]):
+                kp += robust(pixel(joints[kpj[k]], R, t, K), kpuv[k], kpconf[k], s2)
+            out[1] = kp
+            # pairs: rows (hips), (shoulders), (wrists) - the hands' joints
+            hz = ((R * joints[pairs[0, 0]] + t)[2] + (R * joints[pairs[0, 1]] + t)[2]) / wp.float64(2.0)
+            depth = wp.float64(0.0)
+            for k in range(didx.shape[0]):
+                rel = (R * joints[kpj[didx[k]]] + t)[2] - hz
+                depth += wp.max(wp.float64(0.0), dneed[k] - dsign[k] * rel)
+            out[2] = depth
+            hands = wp.float64(0.0)
+            for h in range(2):
+                j = pairs[2, h]
+                hands += robust(pixel(joints[j] + rot[j] * hoff[h], R, t, K), huv[h], hconf[h], s2)
+            out[3] = hands
+            turn = wp.float64(0.0)
+            for k in range(tlines.shape[0]):
+                ca = R * joints[tlines[k, 0]] + t
+                cb = R * joints[tlines[k, 1]] + t
+                turn += tconf[k] * (wp.float64(1.0) - cosine(wp.vec2d(cb[0] - ca[0], cb[2] - ca[2]), twant[k]))
+            out[4] = turn
+            out[5] = wp.float64(0.0)
+            if lean[2] > wp.float64(0.0):  # (want y, want z, confidence); 0: no trunk line
+                s0 = R * joints[pairs[1, 0]] + t
+                s1 = R * joints[pairs[1, 1]] + t
+                h0 = R * joints[pairs[0, 0]] + t
+                h1 = R * joints[pairs[0, 1]] + t
+                two = wp.float64(2.0)
+                trunk = wp.vec2d((s0[1] + s1[1]) / two - (h0[1] + h1[1]) / two, (s0[2] + s1[2]) / two - (h0[2] + h1[2]) / two)
+                out[5] = lean[2] * (wp.float64(1.0) - cosine(trunk, wp.vec2d(lean[0], lean[1])))
+            for f in range(2):
+                lo = wp.float64(1.0e300)
+                sx = wp.float64(0.0)
+                sy = wp.float64(0.0)
+                for k in range(fstart[f], fstart[f + 1]):
+                    p = proxy[fverts[k]]
+                    lo = wp.min(lo, p[2])
+                    sx += p[0]
+                    sy += p[1]
+                n = wp.float64(wp.max(fstart[f + 1] - fstart[f], 1))
+                out[6 + f] = lo
+                out[8 + 2 * f] = sx / n
+                out[9 + 2 * f] = sy / n
+
+        _KERNELS = (fk, skin, lift_project, penetrate, skin_some, lift_project_some, deepest_of, penetrate_held, extras)
     return _KERNELS
+
+
+class PoseTerms:
+    """The pose energy's terms over the joints and feet of the pose a `KernelPoser` last posed,
+    in one kernel launch instead of some twenty numpy calls (tasks/body/fit.py `PoseEnergy.terms`):
+    `__call__` returns (12,) float64 - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean before
+    their weights (as `reach_excess` and the `KeypointTerms` methods give them; 0 without
+    keypoints), each foot's lowest height [m] (2) and floor-plane centre [m] (2 x 2), as
+    `foot_state` gives them. Agrees with the numpy terms to ~1e-12 (tested)."""
+
+    def __init__(self, kernel: "KernelPoser", view, chest: int, arms, behind: float, keypoints, hand_offset: np.ndarray,
+                 hand_joints, hips, shoulders, feet: tuple[np.ndarray, np.ndarray]) -> None:
+        import warp as wp
+
+        from tasks.body.keypoints import _KP_JOINTS
+
+        extras = _kernels()[8]
+        kt = keypoints
+        i32 = np.int32
+        n = len(_KP_JOINTS)
+        if kt is None:  # no keypoints: those terms are 0
+            kpconf, kpuv, s2 = np.zeros(n), np.zeros((n, 2)), 1.0
+            didx, dneed, dsign = np.zeros(0, i32), np.zeros(0), np.zeros(0)
+            huv, hconf = np.zeros((2, 2)), np.zeros(2)
+            tlines, twant, tconf = np.zeros((0, 2), i32), np.zeros((0, 2)), np.zeros(0)
+            lean = (0.0, 0.0, 0.0)
+        else:
+            kpconf, kpuv, s2 = np.asarray(kt.conf, np.float64), np.asarray(kt.uv, np.float64), float(kt.s2)
+            didx = np.asarray(kt.depth_idx, i32)
+            dneed, dsign = np.asarray(kt.depth_need, np.float64), np.asarray(kt.depth_sign, np.float64)
+            huv, hconf = np.asarray(kt.hand_uv, np.float64), np.asarray(kt.hand_conf, np.float64)
+            tlines = np.asarray([ab for ab, _, _ in kt.turn_lines], i32).reshape(-1, 2)
+            twant = np.asarray([w for _, w, _ in kt.turn_lines], np.float64).reshape(-1, 2)
+            tconf = np.asarray([c for _, _, c in kt.turn_lines], np.float64)
+            lean = (0.0, 0.0, 0.0) if kt.lean is None else (float(kt.lean[0][0]), float(kt.lean[0][1]), float(kt.lean[1]))
+            if lean[2] <= 0:
+                lean = (0.0, 0.0, 0.0)
+        fstart = np.array([0, len(feet[0]), len(feet[0]) + len(feet[1])], i32)
+        self.out = np.zeros(12)
+        self._keep = keep = [np.ascontiguousarray(a) for a in (
+            np.asarray(arms, i32).reshape(-1, 3), np.asarray(_KP_JOINTS, i32), kpuv, kpconf, didx, dneed, dsign,
+            np.asarray([list(hips), list(shoulders), list(hand_joints)], i32), np.asarray(hand_offset, np.float64),
+            huv, hconf, tlines, twant, tconf, fstart, np.concatenate(feet).astype(i32))]
+        arms_, kpj, kpuv_, kpconf_, didx_, dneed_, dsign_, pairs, hoff, huv_, hconf_, tl, tw, tc, fs, fv = keep
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device="cpu", copy=False)
+
+        a_GR, a_Gt, a_joints, a_p0, a_p1, a_proxy, a_zmin, a_pen = kernel._arrays
+        v2, v3 = wp.vec2d, wp.vec3d
+        self._cmd = wp.launch(extras, dim=1, device="cpu", record_cmd=True, inputs=[
+            a_joints, a_GR, a_proxy, wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()), int(chest),
+            arr(arms_, wp.int32), float(behind), arr(kpj, wp.int32), arr(kpuv_, v2), arr(kpconf_, wp.float64), float(s2),
+            arr(didx_, wp.int32), arr(dneed_, wp.float64), arr(dsign_, wp.float64), arr(pairs, wp.int32), arr(hoff, v3),
+            arr(huv_, v2), arr(hconf_, wp.float64), arr(tl, wp.int32), arr(tw, v2), arr(tc, wp.float64), v3(*lean),
+            arr(fs, wp.int32), arr(fv, wp.int32), arr(self.out, wp.float64)])
+
+    def __call__(self) -> np.ndarray:
+        """The terms of the pose the kernel poser last posed (the buffer, overwritten by the next call)."""
+        self._cmd.launch()
+        return self.out
 
 
 class KernelPoser:
@@ -146,7 +373,7 @@ class KernelPoser:
     def __init__(self, poser, floor: bool, raster, view) -> None:
         import warp as wp
 
-        fk, skin, lift_project, penetrate = _kernels()
+        fk, skin, lift_project, penetrate = _kernels()[:4]
         self.floor = bool(floor)
         self.raster = raster
         P, C = len(poser.proxy_rest), len(poser.c0)
@@ -192,23 +419,52 @@ class KernelPoser:
             a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), a_pen])
         # far-off points (behind the camera) clamped a few images away, as Rasteriser does
         self._project = None
+        self._view = view
         if raster is not None:
             self._project = wp.launch(lift_project, dim=P, device="cpu", record_cmd=True, inputs=[
                 a_proxy, a_zmin, int(self.floor), wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()),
                 -4.0 * raster.width, 5.0 * raster.width, raster._w[0]])
 
+        self._poser = poser
+        self._held: _Held | None = None
+        self._last_held = False
+        self.filled = raster  # what the last `fill` filled: .image, .box, .roi (a Rasteriser or the held union)
+
     def pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> float:
         """Pose (and, with a rasteriser, project) the proxy; returns the floor's lift [m] (0
-        without `floor`). The joints and capsule ends are lifted too."""
+        without `floor`). The joints and capsule ends are lifted too. While a part is held
+        (`hold`) and this pose moves only the rest, only the rest is skinned and projected."""
         self.rotvecs[:] = rotvecs
         self.root[0] = root_translation
         self._fk.launch()
+        h = self._held
+        self._last_held = False
+        if h is not None and np.array_equal(self.root[0], h.root) and np.array_equal(self.rotvecs[h.still], h.rotvecs):
+            h.skin.launch()  # the moving vertices' minimum into the zmin that fk cleared
+            zmin = min(float(self._zmin[0]), h.zmin_still)
+            if not self.floor or zmin == h.zmin:
+                if h.dirty:  # a whole evaluation since moved the held vertices with another lift
+                    self.proxy[h.still_v] = h.proxy[h.still_v]
+                    h.dirty = False
+                self.raster._uv[h.edge] = h.uv[h.edge]  # the points the moving faces share with the held ones
+                self._zmin[0] = zmin
+                h.project.launch()
+                self._last_held = True
+                return self._lift()
+        if h is not None:
+            h.dirty = True  # posed whole (another part moved, or the floor): the held vertices move too
         self._skin.launch()
-        lift = -float(self._zmin[0]) if self.floor else 0.0
         if self._project is not None:
             self._project.launch()  # lifts the proxy in place
-        elif self.floor:
+            return self._lift()
+        lift = self._lift()
+        if self.floor:
             self.proxy[:, 2] += lift
+        return lift
+
+    def _lift(self) -> float:
+        """The floor's lift [m] from the proxy's lowest point, applied to the joints and capsules."""
+        lift = -float(self._zmin[0]) if self.floor else 0.0
         if self.floor:
             self.joints[:, 2] += lift
             self.cap_p0[:, 2] += lift
@@ -218,12 +474,152 @@ class KernelPoser:
     def penetration(self) -> float:
         """Σ_p d_p [m] of the pose last posed (`Poser.penetration(...).sum()`)."""
         self._pen[0] = 0.0
-        self._pen_cmd.launch()
+        (self._held.penetrate if self._last_held else self._pen_cmd).launch()
         return float(self._pen[0])
 
     def fill(self) -> np.ndarray:
-        """The silhouette of the pose last posed (the rasteriser's buffer)."""
-        return self.raster.fill_projected()
+        """The silhouette of the pose last posed (the rasteriser's buffer, or while a part is
+        held and the pose moved only the rest, the union of the held part's and the rest's)."""
+        if not self._last_held:
+            self.filled = self.raster
+            return self.raster.fill_projected()
+        h = self._held
+        h.moving_r.fill_projected()
+        h.union.compose(h.still_r, h.moving_r)
+        self.filled = h.union
+        return h.union.image
+
+    def hold(self, root_translation: np.ndarray, rotvecs: np.ndarray, moving: np.ndarray) -> bool:
+        """Pose (root_translation (3,) [m], rotvecs (J, 3) [rad]) and keep still what the joints
+        `moving` ((J,) bool) and their descendants do not move: until `release`, a pose that
+        differs from this one only in those joints' rotations (and, standing on the floor,
+        leaves its lowest point where it was) skins and projects only the vertices they move,
+        fills only the triangles touching those, counts only their penetration and that into
+        their capsules, and gives the whole evaluation's numbers to the bit (a pose fit spends
+        most of its evaluations on a limb or the torso: tasks/body/fit.py `optimise_pose`).
+        Returns False, holding nothing, where the moving part is most of the body (the root
+        moves everything), or without a rasteriser."""
+        self.release()
+        poser = self._poser
+        move = np.zeros(J, bool)
+        move[np.asarray(moving, bool)] = True
+        for j, p in enumerate(PARENTS):  # tree order: every parent before its children
+            if p >= 0 and move[p]:
+                move[j] = True
+        if self._project is None or move[0] or not move.any():
+            return False
+        start, joint = self._keep[6], self._keep[7]
+        counts = np.diff(start)
+        vmove = np.zeros(len(counts), bool)
+        np.logical_or.at(vmove, np.repeat(np.arange(len(counts)), counts), move[joint])
+        if vmove.mean() > 0.6:
+            return False
+        faces = self.raster._faces
+        fmove = vmove[faces].any(axis=1)
+        # the held pose, posed whole, its still vertices' lowest point before the lift
+        self.rotvecs[:] = rotvecs
+        self.root[0] = root_translation
+        self._fk.launch()
+        self._skin.launch()
+        zmin = float(self._zmin[0])
+        zmin_still = float(self.proxy[~vmove, 2].min()) if (~vmove).any() else np.inf
+        self._project.launch()
+        self._lift()
+        import warp as wp
+
+        from tasks.body.silhouette import Rasteriser
+
+        skin_some, lift_project_some, deepest_of, penetrate_held = _kernels()[4:8]
+        v3 = wp.vec3d
+        a_GR, a_Gt, a_joints, a_p0, a_p1, a_proxy, a_zmin, a_pen = self._arrays
+        heads, parents, cap_joint, c0, c1, rest, start, joint, weight, radius, reach = self._keep
+        r = self.raster
+        still_r = Rasteriser(faces[~fmove], r.width, r.height, r.points, cull=r.cull, share=r)
+        still_r.fill_projected()
+        moving_r = Rasteriser(faces[fmove], r.width, r.height, r.points, cull=r.cull, share=r)
+        which = np.flatnonzero(vmove).astype(np.int32)
+        cmove = move[np.asarray(poser.cap_joint)]
+        still_caps = np.flatnonzero(~cmove).astype(np.int32)
+        moving_caps = np.flatnonzero(cmove).astype(np.int32)
+        deep = np.zeros(len(vmove))
+        keep = [which, still_caps, moving_caps, vmove.astype(np.int32), deep]
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device="cpu", copy=False)
+
+        wp.launch(deepest_of, dim=len(vmove), device="cpu", inputs=[
+            a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), arr(still_caps, wp.int32),
+            arr(deep, wp.float64)])
+        edge = np.setdiff1d(np.unique(faces[fmove]), which).astype(np.int64)
+        view = self._view
+        self._held = _Held(
+            root=self.root[0].copy(), rotvecs=self.rotvecs[~move].copy(), still=~move, still_v=~vmove,
+            zmin=zmin, zmin_still=zmin_still, proxy=self.proxy.copy(), uv=r._uv.copy(), edge=edge,
+            still_r=still_r, moving_r=moving_r, union=_Union(r.height, r.width), keep=keep,
+            skin=wp.launch(skin_some, dim=len(which), device="cpu", record_cmd=True, inputs=[
+                arr(rest, v3), arr(start, wp.int32), arr(joint, wp.int32), arr(weight, wp.float64), a_GR, a_Gt,
+                arr(which, wp.int32), a_proxy, a_zmin]),
+            project=wp.launch(lift_project_some, dim=len(which), device="cpu", record_cmd=True, inputs=[
+                a_proxy, a_zmin, int(self.floor), wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()),
+                -4.0 * r.width, 5.0 * r.width, arr(which, wp.int32), r._w[0]]),
+            penetrate=wp.launch(penetrate_held, dim=len(vmove), device="cpu", record_cmd=True, inputs=[
+                a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), arr(keep[3], wp.int32),
+                arr(deep, wp.float64), arr(moving_caps, wp.int32), a_pen]))
+        return True
+
+    def release(self) -> None:
+        """Hold nothing (`hold`): every pose is posed whole again."""
+        self._held = None
+        self._last_held = False
 
 
-__all__ = ["KernelPoser"]
+class _Union:
+    """The union of two rasterisers' fills, (height, width) uint8 {0, 1}, with its box (x, y,
+    w, h); like a Rasteriser's, only the last box is cleared before the next one."""
+
+    def __init__(self, height: int, width: int) -> None:
+        self.image = np.zeros((height, width), np.uint8)
+        self.box = (0, 0, 0, 0)
+
+    def compose(self, a, b) -> None:
+        from tasks.body.silhouette import box_union, box_window
+
+        x, y, w, h = self.box
+        self.image[y:y + h, x:x + w] = 0
+        self.box = box_union(a.box, b.box)
+        rows, cols = box_window(self.box)
+        np.bitwise_or(a.image[rows, cols], b.image[rows, cols], out=self.image[rows, cols])
+
+    def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
+        from tasks.body.silhouette import box_window
+
+        return box_window(self.box, other)
+
+
+@dataclass
+class _Held:
+    """`KernelPoser.hold`'s still part: the held pose (root (3,), the still joints' rotvecs),
+    which joints and vertices stay still, the lowest point (before the lift) of all and of the
+    still vertices, the proxy and its pixels as posed whole, the still vertices the moving
+    faces share (`edge`), the two rasterisers (still: filled once), and the recorded launches."""
+
+    root: np.ndarray
+    rotvecs: np.ndarray
+    still: np.ndarray
+    still_v: np.ndarray
+    zmin: float
+    zmin_still: float
+    proxy: np.ndarray
+    uv: np.ndarray
+    edge: np.ndarray
+    still_r: object
+    moving_r: object
+    union: _Union
+    keep: list
+    skin: object
+    project: object
+    penetrate: object
+    dirty: bool = False
+
+
+__all__ = ["KernelPoser", "PoseTerms"]

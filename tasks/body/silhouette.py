@@ -99,6 +99,22 @@ def _kernel():
     return _KERNEL
 
 
+def box_union(*boxes: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    """The smallest box (x, y, w, h) holding `boxes` ((0, 0, 0, 0): empty, and empty ones skipped)."""
+    some = [b for b in boxes if b[2] > 0 and b[3] > 0]
+    if not some:
+        return (0, 0, 0, 0)
+    x0 = min(b[0] for b in some)
+    y0 = min(b[1] for b in some)
+    return (x0, y0, max(b[0] + b[2] for b in some) - x0, max(b[1] + b[3] for b in some) - y0)
+
+
+def box_window(*boxes: tuple[int, int, int, int]) -> tuple[slice, slice]:
+    """(rows, columns) of `box_union(*boxes)`."""
+    x, y, w, h = box_union(*boxes)
+    return slice(y, y + h), slice(x, x + w)
+
+
 class Rasteriser:
     """Fills the union of a fixed set of triangles (`faces` (Q, 3) into a point array) into a
     (height, width) uint8 {0, 1} image, again and again: the buffers stay allocated, so one
@@ -106,12 +122,17 @@ class Rasteriser:
     triangles whose image-space corners turn clockwise on screen (positive area with y down:
     the side a closed surface shows the camera, in the rig's winding) are filled. `box` is the
     filled pixels' bounding box (x, y, w, h), as cv2.boundingRect gives it; only that box is
-    cleared before the next fill, and the launch is recorded once and replayed."""
+    cleared before the next fill, and the launch is recorded once and replayed. With `share`,
+    the point buffer is that rasteriser's: two sets of faces over the same points, filled
+    apart (tasks/body/kernels.py fills the moving part of a body so)."""
 
-    def __init__(self, faces: np.ndarray, width: int, height: int, points: int, cull: bool = False) -> None:
+    def __init__(self, faces: np.ndarray, width: int, height: int, points: int, cull: bool = False,
+                 share: "Rasteriser | None" = None) -> None:
         import warp as wp
 
         _quiet(wp)  # before warp's first array: it would announce itself on stdout
+        if share is not None and share.points != points:
+            raise InputError(f"rasterise: the shared point buffer holds {share.points} points, expected {points}")
         f = np.ascontiguousarray(faces, np.int32)
         if f.ndim != 2 or f.shape[1] != 3:
             raise InputError(f"rasterise: faces must be (Q, 3), got {f.shape}")
@@ -119,10 +140,10 @@ class Rasteriser:
             raise InputError(f"rasterise: faces index points 0..{points - 1}, got indices {f.min()}..{f.max()}")
         self.width, self.height, self.points, self.cull = int(width), int(height), int(points), bool(cull)
         self.image = np.zeros((self.height, self.width), np.uint8)
-        self._uv = np.zeros((self.points, 2), np.float32)
+        self._uv = share._uv if share is not None else np.zeros((self.points, 2), np.float32)
         self._faces = f
         self._box = np.zeros(4, np.int32)
-        self._w = (wp.array(self._uv, dtype=wp.vec2, device="cpu", copy=False),
+        self._w = (share._w[0] if share is not None else wp.array(self._uv, dtype=wp.vec2, device="cpu", copy=False),
                    wp.array(self._faces, dtype=wp.int32, device="cpu", copy=False),
                    wp.array(self.image, dtype=wp.uint8, device="cpu", copy=False),
                    wp.array(self._box, dtype=wp.int32, device="cpu", copy=False))
@@ -133,14 +154,7 @@ class Rasteriser:
     def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
         """(rows, columns): the smallest window holding the last fill's box and `other` (x, y,
         w, h), outside which both are empty."""
-        boxes = [b for b in (self.box, other) if b[2] > 0 and b[3] > 0]
-        if not boxes:
-            return slice(0, 0), slice(0, 0)
-        x0 = min(b[0] for b in boxes)
-        y0 = min(b[1] for b in boxes)
-        x1 = max(b[0] + b[2] for b in boxes)
-        y1 = max(b[1] + b[3] for b in boxes)
-        return slice(y0, y1), slice(x0, x1)
+        return box_window(self.box, other)
 
     def __call__(self, uv: np.ndarray) -> np.ndarray:
         """The filled image for pixel positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5,
@@ -253,4 +267,4 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(inter / union) if union else 1.0
 
 
-__all__ = ["FitView", "Rasteriser", "downscale_mask", "fit_view", "height_mismatch", "iou", "mismatch", "rasterise", "vertical_extent"]
+__all__ = ["FitView", "Rasteriser", "box_union", "box_window", "downscale_mask", "fit_view", "height_mismatch", "iou", "mismatch", "rasterise", "vertical_extent"]
