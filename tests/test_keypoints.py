@@ -355,6 +355,7 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
     from tasks.body.fit import EnergyParams, PoseEnergy, Target, foot_state, reach_excess
     from tasks.body.rig import Poser
     from tasks.body.space import make_space
+    from tasks.body.support import balance_excess
 
     cam = _camera()
     t0, r0 = np.zeros(3), np.zeros((J, 3))
@@ -376,7 +377,8 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
     kt, view = en.target.keypoints, en.target.view
     assert kt.turn_lines and kt.lean is not None and len(kt.depth_idx) and kt.hand_conf.all()
     rng = np.random.default_rng(3)
-    seen = np.zeros(12, bool)
+    seen = np.zeros(13, bool)
+    p = en.p
     for _ in range(40):
         x = x0 + rng.normal(0, 0.3, len(x0))
         en.terms(x)
@@ -388,7 +390,21 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
         camj = k.joints @ view.R.T + view.t
         height, centre = foot_state(k.proxy, en.feet)
         want = np.r_[reach_excess(en.poser.heads, t, r, k.joints, en.p.reach_behind, k.rot), kt.reprojection(juv),
-                     kt.depth_order(z), kt.hands(huv), kt.turn(camj), kt.lean_off(camj), height, centre.ravel()]
+                     kt.depth_order(z), kt.hands(huv), kt.turn(camj), kt.lean_off(camj), height, centre.ravel(),
+                     balance_excess(k.proxy, p.contact_m, p.balance_margin)]
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12), np.abs(got - want).max()
         seen |= np.abs(want) > 1e-6
     assert seen.all()
+    # E_balance's support polygon on made-up floors: one point, a segment, collinear points,
+    # duplicates, a square with the centre of mass inside and beyond its edge
+    k = en.kernel
+    P = len(k.proxy)
+    for floor in ([(0.1, 0.2)], [(0.0, 0.0), (0.3, 0.1)], [(0.0, 0.0), (0.1, 0.1), (0.2, 0.2), (0.05, 0.05)],
+                  [(0.2, 0.0)] * 5, [(-0.1, -0.1), (0.1, -0.1), (0.1, 0.1), (-0.1, 0.1), (0.0, 0.05)],
+                  [(0.3, 0.0), (0.5, 0.0), (0.5, 0.2), (0.3, 0.2), (0.4, 0.1), (0.3, 0.1)]):
+        pts = rng.normal(0, 0.05, (P, 3)) + [0.0, 0.0, 1.0]  # the body above the floor
+        pts[: len(floor), :2] = floor
+        pts[: len(floor), 2] = 0.0
+        k.proxy[:] = pts
+        got = en.extras()[12]
+        assert got == pytest.approx(balance_excess(pts, p.contact_m, p.balance_margin), rel=1e-12, abs=1e-12), floor

@@ -65,7 +65,6 @@ from tasks.body.kernels import KernelPoser, PoseTerms
 from tasks.body.rig import Posed, Poser, Rig, RigParams, build_rig, surface_normals
 from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
-from tasks.body.support import balance_excess
 from tasks.camera import Camera
 
 log = logging.getLogger(__name__)
@@ -418,7 +417,8 @@ class PoseEnergy:
         self.kernel = KernelPoser(poser, space.floor, target.rasteriser(rig.proxy_faces, len(poser.proxy_rest)), target.view)
         # and the terms over the joints and feet, in one more
         self.extras = PoseTerms(self.kernel, target.view, _CHEST, _ARMS, params.reach_behind, target.keypoints,
-                                self.hand_offset, self.hands, _HIP_JOINTS, _SHOULDER_JOINTS, self.feet)
+                                self.hand_offset, self.hands, _HIP_JOINTS, _SHOULDER_JOINTS, self.feet, params.contact_m,
+                                params.balance_margin)
 
     def anchor(self, fit: PoseFit) -> FootAnchors:
         """Anchor E_contact at the feet of `fit`, the previous frame's pose (stood on the floor
@@ -470,7 +470,7 @@ class PoseEnergy:
         e_i = k.penetration() if self.p.gamma > 0 else 0.0
         out = np.maximum(r - self.hi, 0) + np.maximum(self.lo - r, 0)
         e = e_s + self.p.beta * e_t + self.p.gamma * e_i + self.p.limit_weight * float(out[1:].sum())
-        # reach_excess, the KeypointTerms and foot_state of this pose, in one kernel (tasks/body/kernels.py)
+        # reach_excess, the KeypointTerms, foot_state and balance_excess of this pose, in one kernel (tasks/body/kernels.py)
         ex = self.extras()
         if self.p.reach_weight > 0:
             e += self.p.reach_weight * float(ex[0])
@@ -483,7 +483,7 @@ class PoseEnergy:
             if self.p.turn_weight > 0 or self.p.lean_weight > 0:
                 e += self.p.turn_weight * float(ex[4]) + self.p.lean_weight * float(ex[5])
         if self.space.floor and self.p.balance_weight > 0:
-            e += self.p.balance_weight * balance_excess(posed.proxy, self.p.contact_m, self.p.balance_margin)
+            e += self.p.balance_weight * float(ex[12])
         if self.anchors is not None and self.space.floor and self.p.contact_weight > 0:
             e += self.p.contact_weight * contact_slide(ex[6:8], ex[8:12].reshape(2, 2), self.anchors, self.p.contact_m,
                                                        self.p.contact_cap)

@@ -231,6 +231,90 @@ def _kernels():
                 return wp.dot(d, want) / n
             return wp.float64(0.0)
 
+        @wp.func
+        def cross(o: wp.vec2d, a: wp.vec2d, b: wp.vec2d) -> wp.float64:
+            u = a - o
+            v = b - o
+            return wp.float64(u[0] * v[1] - u[1] * v[0])
+
+        @wp.func
+        def support(proxy: wp.array(dtype=wp.vec3d), contact_m: wp.float64, margin: wp.float64,
+                    pts: wp.array(dtype=wp.vec2d), hull: wp.array(dtype=wp.vec2d)) -> wp.float64:
+            # tasks/body/support.py balance_excess: the centre of mass (the proxy's mean) seen from
+            # above against the convex hull of the vertices within contact_m of the floor, their
+            # floor-plane positions rounded to float32 as cv2.convexHull takes them there
+            sx = wp.float64(0.0)
+            sy = wp.float64(0.0)
+            n = int(0)
+            for i in range(proxy.shape[0]):
+                p = proxy[i]
+                sx += p[0]
+                sy += p[1]
+                if p[2] < contact_m:
+                    q = wp.vec2d(wp.float64(wp.float32(p[0])), wp.float64(wp.float32(p[1])))
+                    # insertion by (x, y): the monotone chain's order
+                    k = n
+                    while k > 0 and (pts[k - 1][0] > q[0] or (pts[k - 1][0] == q[0] and pts[k - 1][1] > q[1])):
+                        pts[k] = pts[k - 1]
+                        k -= 1
+                    pts[k] = q
+                    n += 1
+            if n == 0:
+                return wp.float64(0.0)
+            count = wp.float64(proxy.shape[0])
+            com = wp.vec2d(sx / count, sy / count)
+            # Andrew's monotone chain, collinear points dropped (as cv2.convexHull drops them)
+            m = int(0)
+            for i in range(n):
+                while m >= 2 and cross(hull[m - 2], hull[m - 1], pts[i]) <= wp.float64(0.0):
+                    m -= 1
+                hull[m] = pts[i]
+                m += 1
+            lower = m + 1
+            for r in range(n - 1):
+                i = n - 2 - r
+                while m >= lower and cross(hull[m - 2], hull[m - 1], pts[i]) <= wp.float64(0.0):
+                    m -= 1
+                hull[m] = pts[i]
+                m += 1
+            if n > 1:
+                m -= 1  # the chain closed on its first point
+            if m < 3:  # a support of one or two points: the distance to that point or segment
+                a = hull[0]
+                b = hull[m - 1]
+                ab = b - a
+                t = wp.clamp(wp.dot(com - a, ab) / wp.max(wp.dot(ab, ab), wp.float64(1.0e-12)), wp.float64(0.0), wp.float64(1.0))
+                return wp.length(com - (a + t * ab)) + margin
+            cx = wp.float64(0.0)
+            cy = wp.float64(0.0)
+            for i in range(m):
+                cx += hull[i][0]
+                cy += hull[i][1]
+            centre = wp.vec2d(cx / wp.float64(m), cy / wp.float64(m))
+            # the largest edge-line distance, with the normals' sign that puts the hull's centre inside
+            worst = wp.float64(-1.0e300)
+            worst_centre = wp.float64(-1.0e300)
+            for i in range(m):
+                a = hull[i]
+                e = hull[(i + 1) % m] - a
+                length = wp.sqrt(e[0] * e[0] + e[1] * e[1])
+                if length > wp.float64(1.0e-9):
+                    nrm = wp.vec2d(e[1] / length, -e[0] / length)
+                    off = wp.dot(nrm, a)
+                    worst = wp.max(worst, wp.dot(nrm, com) - off)
+                    worst_centre = wp.max(worst_centre, wp.dot(nrm, centre) - off)
+                    # the flipped normals' values, for a hull in the other winding
+            if worst_centre > wp.float64(0.0):
+                worst = wp.float64(-1.0e300)
+                for i in range(m):
+                    a = hull[i]
+                    e = hull[(i + 1) % m] - a
+                    length = wp.sqrt(e[0] * e[0] + e[1] * e[1])
+                    if length > wp.float64(1.0e-9):
+                        nrm = wp.vec2d(e[1] / length, -e[0] / length)
+                        worst = wp.max(worst, wp.dot(-nrm, com) + wp.dot(nrm, a))
+            return wp.max(worst + margin, wp.float64(0.0))
+
         @wp.kernel
         def extras(joints: wp.array(dtype=wp.vec3d), rot: wp.array(dtype=wp.mat33d), proxy: wp.array(dtype=wp.vec3d),
                    R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, chest: int, arms: wp.array(dtype=wp.int32, ndim=2),
@@ -240,6 +324,7 @@ def _kernels():
                    hoff: wp.array(dtype=wp.vec3d), huv: wp.array(dtype=wp.vec2d), hconf: wp.array(dtype=wp.float64),
                    tlines: wp.array(dtype=wp.int32, ndim=2), twant: wp.array(dtype=wp.vec2d), tconf: wp.array(dtype=wp.float64),
                    lean: wp.vec3d, fstart: wp.array(dtype=wp.int32), fverts: wp.array(dtype=wp.int32),
+                   contact_m: wp.float64, margin: wp.float64, pts: wp.array(dtype=wp.vec2d), hull: wp.array(dtype=wp.vec2d),
                    out: wp.array(dtype=wp.float64)):
             # one thread: the pose energy's terms over the joints and feet (PoseTerms)
             back = wp.vec3d(rot[chest][0, 1], rot[chest][1, 1], rot[chest][2, 1])
@@ -294,6 +379,8 @@ def _kernels():
                 out[6 + f] = lo
                 out[8 + 2 * f] = sx / n
                 out[9 + 2 * f] = sy / n
+            out[12] = support(proxy, contact_m, margin, pts, hull)
+
 
         _KERNELS = (fk, skin, lift_project, penetrate, skin_some, lift_project_some, deepest_of, penetrate_held, extras)
     return _KERNELS
@@ -302,13 +389,15 @@ def _kernels():
 class PoseTerms:
     """The pose energy's terms over the joints and feet of the pose a `KernelPoser` last posed,
     in one kernel launch instead of some twenty numpy calls (tasks/body/fit.py `PoseEnergy.terms`):
-    `__call__` returns (12,) float64 - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean before
+    `__call__` returns (13,) float64 - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean before
     their weights (as `reach_excess` and the `KeypointTerms` methods give them; 0 without
     keypoints), each foot's lowest height [m] (2) and floor-plane centre [m] (2 x 2), as
-    `foot_state` gives them. Agrees with the numpy terms to ~1e-12 (tested)."""
+    `foot_state` gives them, and E_balance before its weight [m] (`balance_excess` with
+    `contact_m` and `margin`; the pose must stand on the floor for it to mean anything).
+    Agrees with the numpy terms to ~1e-12 (tested)."""
 
     def __init__(self, kernel: "KernelPoser", view, chest: int, arms, behind: float, keypoints, hand_offset: np.ndarray,
-                 hand_joints, hips, shoulders, feet: tuple[np.ndarray, np.ndarray]) -> None:
+                 hand_joints, hips, shoulders, feet: tuple[np.ndarray, np.ndarray], contact_m: float, margin: float) -> None:
         import warp as wp
 
         from tasks.body.keypoints import _KP_JOINTS
@@ -335,7 +424,9 @@ class PoseTerms:
             if lean[2] <= 0:
                 lean = (0.0, 0.0, 0.0)
         fstart = np.array([0, len(feet[0]), len(feet[0]) + len(feet[1])], i32)
-        self.out = np.zeros(12)
+        self.out = np.zeros(13)
+        P = len(kernel.proxy)
+        self._pts, self._hull = np.zeros((P, 2)), np.zeros((2 * P + 2, 2))  # the support polygon's scratch
         self._keep = keep = [np.ascontiguousarray(a) for a in (
             np.asarray(arms, i32).reshape(-1, 3), np.asarray(_KP_JOINTS, i32), kpuv, kpconf, didx, dneed, dsign,
             np.asarray([list(hips), list(shoulders), list(hand_joints)], i32), np.asarray(hand_offset, np.float64),
@@ -352,7 +443,8 @@ class PoseTerms:
             arr(arms_, wp.int32), float(behind), arr(kpj, wp.int32), arr(kpuv_, v2), arr(kpconf_, wp.float64), float(s2),
             arr(didx_, wp.int32), arr(dneed_, wp.float64), arr(dsign_, wp.float64), arr(pairs, wp.int32), arr(hoff, v3),
             arr(huv_, v2), arr(hconf_, wp.float64), arr(tl, wp.int32), arr(tw, v2), arr(tc, wp.float64), v3(*lean),
-            arr(fs, wp.int32), arr(fv, wp.int32), arr(self.out, wp.float64)])
+            arr(fs, wp.int32), arr(fv, wp.int32), float(contact_m), float(margin), arr(self._pts, v2), arr(self._hull, v2),
+            arr(self.out, wp.float64)])
 
     def __call__(self) -> np.ndarray:
         """The terms of the pose the kernel poser last posed (the buffer, overwritten by the next call)."""
