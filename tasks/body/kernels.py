@@ -10,6 +10,12 @@ a CPU kernel's threads one after the other, so sums and minima are taken in a fi
 and the results are deterministic). The arithmetic is float64 like numpy's; the rotation of
 a rotation vector is Rodrigues' formula instead of scipy's quaternions, so poses agree with
 `Poser.pose` to ~1e-15 m, not bit for bit (tested).
+
+Two more savings (0.73 -> 0.44 ms per evaluation over four yoga fits): `KernelPoser.hold`
+keeps still the part of the body a block of the kinematic tree does not move, so that the
+block's evaluations skin, project, fill and test only the part it moves, to the same bits
+as a whole evaluation; and `PoseTerms` computes the energy's terms over the joints and feet
+(E_reach, the keypoint terms, the feet's state, E_balance's support polygon) in one launch.
 """
 
 from __future__ import annotations
@@ -604,7 +610,7 @@ class KernelPoser:
         counts = np.diff(start)
         vmove = np.zeros(len(counts), bool)
         np.logical_or.at(vmove, np.repeat(np.arange(len(counts)), counts), move[joint])
-        if vmove.mean() > 0.6:
+        if vmove.mean() > 0.6 or not vmove.any():  # most of the body, or none of the proxy, moves
             return False
         faces = self.raster._faces
         fmove = vmove[faces].any(axis=1)
