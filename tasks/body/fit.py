@@ -62,7 +62,7 @@ from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joi
 from tasks.body.keypoints import _HIP_JOINTS, _SHOULDER_JOINTS, HAND_LANDMARKS, Keypoints, KeypointTerms
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
 from tasks.body.kernels import KernelPoser, PoseTerms
-from tasks.body.rig import Posed, Poser, Rig, RigParams, build_rig, surface_normals
+from tasks.body.rig import Poser, Rig, RigParams, build_rig, surface_normals
 from tasks.body.silhouette import FitView, Rasteriser, downscale_mask, fit_view, height_mismatch, iou, mismatch, rasterise, vertical_extent
 from tasks.body.space import PoseSpace, make_space
 from tasks.camera import Camera
@@ -361,10 +361,7 @@ def foot_state(proxy: np.ndarray, feet: tuple[np.ndarray, np.ndarray]) -> tuple[
     foot's lowest vertex above the floor (z = 0) and centre (2, 2) [m], the centroid of its
     vertices in the floor plane - the point the synthetic routines keep still (tasks/synth/stance.py)."""
     height = np.array([proxy[m, 2].min() for m in feet])
-    centre = np.empty((len(feet), 2))
-    for k, m in enumerate(feet):
-        c = proxy[m, :2]
-        centre[k] = c.sum(axis=0) / len(c)  # the mean
+    centre = np.stack([proxy[m, :2].mean(axis=0) for m in feet])
     return height, centre
 
 
@@ -456,10 +453,7 @@ class PoseEnergy:
         x = self._pinned(x)
         t, r = self.space.to_pose(x, 0.0)
         k = self.kernel
-        lift = k.pose(t, r)
-        if self.space.floor:
-            t = t + [0, 0, lift]
-        posed = Posed(joints=k.joints, proxy=k.proxy, cap_p0=k.cap_p0, cap_p1=k.cap_p1, rot=k.rot)
+        k.pose(t, r)  # lifted onto the floor in its buffers, which the fill and the terms' kernel read
         sil = k.fill()
         # the kernels' own fill: another mesh's `silhouette` call may have replaced the target's since
         e_s, (sx, sy, sw, sh) = self.target.last_mismatch(k.filled)

@@ -83,12 +83,11 @@ def _kernels():
             zmin[0] = wp.float64(1.0e300)
             pen[0] = wp.float64(0.0)
 
-        @wp.kernel
-        def skin(rest: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.int32), joint: wp.array(dtype=wp.int32),
-                 weight: wp.array(dtype=wp.float64), GR: wp.array(dtype=wp.mat33d), Gt: wp.array(dtype=wp.vec3d),
-                 out: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64)):
-            # linear blend skinning of one proxy vertex over its non-zero weights
-            i = wp.tid()
+        @wp.func
+        def skin_vertex(i: int, rest: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.int32),
+                        joint: wp.array(dtype=wp.int32), weight: wp.array(dtype=wp.float64), GR: wp.array(dtype=wp.mat33d),
+                        Gt: wp.array(dtype=wp.vec3d), out: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64)):
+            # linear blend skinning of proxy vertex i over its non-zero weights
             x = rest[i]
             y = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
             for k in range(start[i], start[i + 1]):
@@ -98,11 +97,16 @@ def _kernels():
             wp.atomic_min(zmin, 0, y[2])
 
         @wp.kernel
-        def lift_project(points: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64), floor: int,
-                         R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, clamp_lo: float, clamp_hi: float,
-                         uv: wp.array(dtype=wp.vec2)):
-            # stand the proxy on z = 0 (with `floor`) and project it into the rasteriser's buffer
-            i = wp.tid()
+        def skin(rest: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.int32), joint: wp.array(dtype=wp.int32),
+                 weight: wp.array(dtype=wp.float64), GR: wp.array(dtype=wp.mat33d), Gt: wp.array(dtype=wp.vec3d),
+                 out: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64)):
+            skin_vertex(wp.tid(), rest, start, joint, weight, GR, Gt, out, zmin)
+
+        @wp.func
+        def lift_project_vertex(i: int, points: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64), floor: int,
+                                R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, clamp_lo: float, clamp_hi: float,
+                                uv: wp.array(dtype=wp.vec2)):
+            # stand vertex i on z = 0 (with `floor`) and project it into the rasteriser's buffer
             p = points[i]
             if floor != 0:
                 p = wp.vec3d(p[0], p[1], p[2] - zmin[0])
@@ -113,6 +117,26 @@ def _kernels():
             u = wp.float32(q[0] / z)
             v = wp.float32(q[1] / z)
             uv[i] = wp.vec2(wp.clamp(u, clamp_lo, clamp_hi), wp.clamp(v, clamp_lo, clamp_hi))
+
+        @wp.kernel
+        def lift_project(points: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64), floor: int,
+                         R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, clamp_lo: float, clamp_hi: float,
+                         uv: wp.array(dtype=wp.vec2)):
+            lift_project_vertex(wp.tid(), points, zmin, floor, R, t, K, clamp_lo, clamp_hi, uv)
+
+        @wp.func
+        def depth_in(x: wp.vec3d, a: wp.vec3d, b: wp.vec3d, r: wp.float64, r2: wp.float64, deepest: wp.float64) -> wp.float64:
+            # the penetration of x into one capsule (a, b, radius r, squared reach r2: negative where the
+            # pair never counts), if deeper than `deepest`
+            if r2 < wp.float64(0.0):
+                return deepest
+            m = x - (a + b) * wp.float64(0.5)
+            if wp.dot(m, m) >= r2:
+                return deepest
+            ab = b - a
+            s = wp.clamp(wp.dot(x - a, ab) / wp.max(wp.dot(ab, ab), wp.float64(1.0e-12)), wp.float64(0.0), wp.float64(1.0))
+            d = r - wp.length(x - (a + s * ab))
+            return wp.max(deepest, d)
 
         @wp.kernel
         def penetrate(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),
@@ -123,18 +147,7 @@ def _kernels():
             x = points[i]
             deepest = wp.float64(0.0)
             for c in range(p0.shape[0]):
-                r2 = reach2[i, c]  # the squared reach; negative where the pair never counts
-                if r2 < wp.float64(0.0):
-                    continue
-                a = p0[c]
-                b = p1[c]
-                m = x - (a + b) * wp.float64(0.5)
-                if wp.dot(m, m) >= r2:
-                    continue
-                ab = b - a
-                s = wp.clamp(wp.dot(x - a, ab) / wp.max(wp.dot(ab, ab), wp.float64(1.0e-12)), wp.float64(0.0), wp.float64(1.0))
-                d = radius[c] - wp.length(x - (a + s * ab))
-                deepest = wp.max(deepest, d)
+                deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
             if deepest > wp.float64(0.0):
                 wp.atomic_add(pen, 0, deepest)
 
@@ -145,43 +158,13 @@ def _kernels():
         def skin_some(rest: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.int32), joint: wp.array(dtype=wp.int32),
                       weight: wp.array(dtype=wp.float64), GR: wp.array(dtype=wp.mat33d), Gt: wp.array(dtype=wp.vec3d),
                       which: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64)):
-            i = which[wp.tid()]
-            x = rest[i]
-            y = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
-            for k in range(start[i], start[i + 1]):
-                j = joint[k]
-                y = y + weight[k] * (GR[j] * x + Gt[j])
-            out[i] = y
-            wp.atomic_min(zmin, 0, y[2])
+            skin_vertex(which[wp.tid()], rest, start, joint, weight, GR, Gt, out, zmin)
 
         @wp.kernel
         def lift_project_some(points: wp.array(dtype=wp.vec3d), zmin: wp.array(dtype=wp.float64), floor: int,
                               R: wp.mat33d, t: wp.vec3d, K: wp.mat33d, clamp_lo: float, clamp_hi: float,
                               which: wp.array(dtype=wp.int32), uv: wp.array(dtype=wp.vec2)):
-            i = which[wp.tid()]
-            p = points[i]
-            if floor != 0:
-                p = wp.vec3d(p[0], p[1], p[2] - zmin[0])
-                points[i] = p
-            cam = R * p + t
-            z = wp.max(cam[2], wp.float64(1.0e-6))
-            q = K * cam
-            u = wp.float32(q[0] / z)
-            v = wp.float32(q[1] / z)
-            uv[i] = wp.vec2(wp.clamp(u, clamp_lo, clamp_hi), wp.clamp(v, clamp_lo, clamp_hi))
-
-        @wp.func
-        def depth_in(x: wp.vec3d, a: wp.vec3d, b: wp.vec3d, r: wp.float64, r2: wp.float64, deepest: wp.float64) -> wp.float64:
-            # `penetrate`'s test of one capsule, as there
-            if r2 < wp.float64(0.0):
-                return deepest
-            m = x - (a + b) * wp.float64(0.5)
-            if wp.dot(m, m) >= r2:
-                return deepest
-            ab = b - a
-            s = wp.clamp(wp.dot(x - a, ab) / wp.max(wp.dot(ab, ab), wp.float64(1.0e-12)), wp.float64(0.0), wp.float64(1.0))
-            d = r - wp.length(x - (a + s * ab))
-            return wp.max(deepest, d)
+            lift_project_vertex(which[wp.tid()], points, zmin, floor, R, t, K, clamp_lo, clamp_hi, uv)
 
         @wp.kernel
         def deepest_of(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),

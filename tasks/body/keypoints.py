@@ -172,7 +172,7 @@ class KeypointTerms:
         """E_depth [m]: joints_depth (J,) camera depths of all major joints [m]."""
         if not len(self.depth_idx):
             return 0.0
-        rel = joints_depth[_KP_JOINTS[self.depth_idx]] - joints_depth[_HIP_JOINTS].sum() / len(_HIP_JOINTS)
+        rel = joints_depth[_KP_JOINTS[self.depth_idx]] - joints_depth[_HIP_JOINTS].mean()
         return float(np.maximum(0.0, self.depth_need - self.depth_sign * rel).sum())
 
     def turn(self, joints_cam: np.ndarray) -> float:
@@ -192,7 +192,7 @@ class KeypointTerms:
         if self.lean is None:
             return 0.0
         want, c = self.lean
-        d = joints_cam[_SHOULDER_JOINTS, 1:].sum(axis=0) / len(_SHOULDER_JOINTS) - joints_cam[_HIP_JOINTS, 1:].sum(axis=0) / len(_HIP_JOINTS)
+        d = joints_cam[_SHOULDER_JOINTS, 1:].mean(axis=0) - joints_cam[_HIP_JOINTS, 1:].mean(axis=0)
         n = np.hypot(*d)
         return c * (1.0 - (float(d @ want / n) if n > 1e-9 else 0.0))
 

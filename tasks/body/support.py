@@ -12,17 +12,12 @@ def hull_halfplanes(hull: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outward unit edge normals n (E, 2) and offsets (E,) of a convex polygon `hull` (H, 2), in
     either winding (as cv2.convexHull returns it): a point x lies max(n x - off) outside it
     (negative inside, exact; outside, a lower bound of its distance)."""
-    # in as few numpy calls as the arithmetic allows (E_balance is in every pose evaluation):
-    # the same operations as np.roll, np.linalg.norm, np.stack and np.mean would do
-    edge = np.concatenate((hull[1:], hull[:1])) - hull
-    length = np.sqrt((edge * edge).sum(axis=1))
+    edge = np.roll(hull, -1, axis=0) - hull
+    length = np.linalg.norm(edge, axis=1)
     ok = length > 1e-9
-    n = np.empty((int(ok.sum()), 2))
-    n[:, 0] = edge[ok, 1]
-    n[:, 1] = -edge[ok, 0]
-    n /= length[ok, None]
+    n = np.stack([edge[ok, 1], -edge[ok, 0]], axis=1) / length[ok, None]
     off = np.einsum("ij,ij->i", n, hull[ok])
-    if (n @ (hull.sum(axis=0) / len(hull)) - off).max() > 0:  # the sign that puts the centroid inside
+    if (n @ hull.mean(axis=0) - off).max() > 0:  # the sign that puts the centroid inside
         n, off = -n, -off
     return n, off
 
@@ -34,7 +29,7 @@ def balance_excess(proxy: np.ndarray, contact_m: float, margin: float) -> float:
     mean stands for the centre of mass (its vertices are about evenly spread over the skin).
     The distance is the largest of the hull's edge-line distances: exact inside, a lower
     bound outside; a support of one or two points (no area) counts as that point or segment."""
-    com = proxy[:, :2].sum(axis=0) / len(proxy)  # the mean
+    com = proxy[:, :2].mean(axis=0)
     low = proxy[proxy[:, 2] < contact_m, :2]
     if not len(low):
         return 0.0
