@@ -326,6 +326,79 @@ def test_hand_term_turns_the_wrist_towards_the_detected_hand(rig):
     assert with_hand < 5 < 20 < without, (with_hand, without)  # measured 1.4 and 33 degrees
 
 
+def test_face_points_sit_on_the_nose_and_beside_the_ears(rig):
+    """The rest-mesh points E_face stands for the detector's nose and ears: the nose tip in
+    front of the head on its midline, the ears left (+X) and right of it, mirror images."""
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.body.keypoints import EAR_OFFSET, face_points
+
+    head = rig.body_part == MAJOR_JOINTS.index("head")
+    v = rig.vertices[head].astype(np.float64)
+    nose, left, right = face_points(rig.vertices, rig.body_part, MAJOR_JOINTS.index("head"))
+    assert nose[1] == pytest.approx(v[:, 1].min(), abs=0.01)  # the most forward (-Y)
+    assert abs(nose[0] - v[:, 0].mean()) <= 0.005
+    assert left[0] == pytest.approx(v[:, 0].max() - EAR_OFFSET[0]) and right[0] == pytest.approx(v[:, 0].min() + EAR_OFFSET[0])
+    assert left[1] == pytest.approx(right[1], abs=0.01) and left[2] == pytest.approx(right[2], abs=0.01)
+    assert nose[1] < left[1] - 0.05  # the ears well behind the nose
+    with pytest.raises(ValueError, match="head"):
+        face_points(rig.vertices, rig.body_part, 99)
+
+
+def test_face_term_turns_the_head_towards_the_detected_face(rig):
+    """A head turned to one side casts almost the silhouette of one turned as far to the
+    other; E_face (the fitted nose tip and ears against the detected ones) tells them apart."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseEnergy, PoseFitParams, Target, optimise_pose
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.body.keypoints import FACE_LANDMARKS, face_points
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    r = np.zeros((J, 3))
+    r[INDEX["head"]] = (0.0, 0.0, 0.7)  # turned 40 degrees about the vertical
+    r = space.to_pose(space.from_pose(np.zeros(3), r), 0.0)[1]
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    posed = poser.pose(np.zeros(3), r)
+    lift = np.array([0, 0, -posed.proxy[:, 2].min()])
+    h = INDEX["head"]
+    pts = face_points(rig.vertices, rig.body_part, MAJOR_JOINTS.index("head"))
+    world = posed.joints[h] + (pts - rig.heads[h]) @ posed.rot[h].T + lift
+    uv_full, _ = cam.project(world, 0)
+    marks, vis = kp.uv.copy(), kp.visibility.copy()
+    for m, at in zip(FACE_LANDMARKS, uv_full):
+        marks[LANDMARKS.index(m)] = at
+        vis[LANDMARKS.index(m)] = 0.99
+    seen = Keypoints(uv=marks, visibility=vis, world=kp.world, found=True, frame=0, width=480, height=360)
+    mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
+    params = EnergyParams(fit_height=360, lean_weight=0.0)
+    x_true = space.from_pose(np.zeros(3), r)
+    free = space.indices("neck01") + space.indices("head")
+    start = x_true.copy()
+    start[space.indices("head")] = -x_true[space.indices("head")]  # the mirror turn
+
+    target = Target(mask, cam, 0, 360, seen, params)
+    en = PoseEnergy(rig, poser, space, target, params, None)
+
+    def e_face(x) -> float:
+        en.terms(x)
+        return float(en.extras()[13])
+
+    assert e_face(x_true) < 1.0 < 50.0 < e_face(start)
+
+    def fitted_turn(face_weight) -> float:
+        p = params.model_copy(update={"face_weight": face_weight})
+        e = PoseEnergy(rig, poser, space, Target(mask, cam, 0, 360, seen, p), p, None)
+        x = optimise_pose(e, start, PoseFitParams(frame=0, energy=p, sweeps=2), free=set(free))
+        got = poser.pose(*space.to_pose(x, 0.0)).rot[h]
+        return float(np.degrees((Rotation.from_matrix(got) * Rotation.from_matrix(posed.rot[h]).inv()).magnitude()))
+
+    with_face, without = fitted_turn(1.0), fitted_turn(0.0)
+    assert with_face < 8 < 25 < without, (with_face, without)  # measured 2.6 and 66 degrees
+
+
 def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
     """E_shape's keypoint term: zero at the true shape, and growing as a longer thigh on a shorter
     shin moves the knee away from its landmark (a standing silhouette shows how long a leg is,
@@ -350,7 +423,7 @@ def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
 
 def test_pose_terms_kernel_matches_the_numpy_terms(rig):
     """The pose energy's one-launch terms (tasks/body/kernels.py PoseTerms) against the numpy
-    functions they stand for - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean and each foot's
+    functions they stand for - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean, E_face and each foot's
     height and centre - over random poses, to 1e-12 relative, with every term non-zero in some."""
     from tasks.body.fit import EnergyParams, PoseEnergy, Target, foot_state, reach_excess
     from tasks.body.rig import Poser
@@ -366,6 +439,10 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
         for m, off in (("index", (6.0, 9.0)), ("pinky", (-4.0, 11.0))):
             uv[LANDMARKS.index(f"{side}_{m}")] = w + off
             vis[LANDMARKS.index(f"{side}_{m}")] = 0.9
+    # the face: nose and ears above the shoulders' middle
+    for m, off in (("nose", (0.0, 8.0)), ("left_ear", (7.0, 2.0)), ("right_ear", (-7.0, 2.0))):
+        uv[LANDMARKS.index(m)] = uv[LANDMARKS.index("left_shoulder")] * 0.5 + uv[LANDMARKS.index("right_shoulder")] * 0.5 + off - (0.0, 60.0)
+        vis[LANDMARKS.index(m)] = 0.8
     world = kp.world.copy()  # a wrist and a knee clearly in front of, behind the hips: E_depth orders them
     world[LANDMARKS.index("left_wrist"), 2] -= 0.4
     world[LANDMARKS.index("right_knee"), 2] += 0.3
@@ -375,9 +452,9 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
     en = PoseEnergy(rig, Poser(rig), space, Target(_truth_mask(rig, cam, 0, t0, r0), cam, 0, cam.height, kp, EnergyParams()),
                     EnergyParams(), x0.copy())
     kt, view = en.target.keypoints, en.target.view
-    assert kt.turn_lines and kt.lean is not None and len(kt.depth_idx) and kt.hand_conf.all()
+    assert kt.turn_lines and kt.lean is not None and len(kt.depth_idx) and kt.hand_conf.all() and kt.face_conf.all()
     rng = np.random.default_rng(3)
-    seen = np.zeros(13, bool)
+    seen = np.zeros(14, bool)
     p = en.p
     for _ in range(40):
         x = x0 + rng.normal(0, 0.3, len(x0))
@@ -387,11 +464,12 @@ def test_pose_terms_kernel_matches_the_numpy_terms(rig):
         t, r = space.to_pose(x, 0.0)
         juv, z = view.project(k.joints)
         huv, _ = view.project(k.joints[en.hands] + np.einsum("hab,hb->ha", k.rot[en.hands], en.hand_offset))
+        fuv, _ = view.project(k.joints[en.face_joint] + en.face_offset @ k.rot[en.face_joint].T)
         camj = k.joints @ view.R.T + view.t
         height, centre = foot_state(k.proxy, en.feet)
         want = np.r_[reach_excess(en.poser.heads, t, r, k.joints, en.p.reach_behind, k.rot), kt.reprojection(juv),
                      kt.depth_order(z), kt.hands(huv), kt.turn(camj), kt.lean_off(camj), height, centre.ravel(),
-                     balance_excess(k.proxy, p.contact_m, p.balance_margin)]
+                     balance_excess(k.proxy, p.contact_m, p.balance_margin), kt.face(fuv)]
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12), np.abs(got - want).max()
         seen |= np.abs(want) > 1e-6
     assert seen.all()

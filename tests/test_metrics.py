@@ -53,6 +53,18 @@ def test_mpjpe_and_procrustes():
     assert M.pa_mpjpe(np.stack([p, p]), np.stack([g, g])) == pytest.approx(0.0, abs=1e-6)
 
 
+def test_orientation_error_is_the_angle_of_the_turn_wherever_the_part_is():
+    rng = np.random.default_rng(1)
+    g = rng.normal(size=(50, 3)) * [0.08, 0.1, 0.12]  # a head-sized point cloud
+    for deg in (0.0, 12.0, 75.0, 170.0):
+        R, _ = cv2.Rodrigues(np.radians(deg) * np.array([0.2, -0.6, 0.77]) / np.linalg.norm([0.2, -0.6, 0.77]))
+        p = g @ R.T + [0.5, -1.0, 2.0]  # turned and moved
+        assert M.orientation_error_deg(p, g) == pytest.approx(deg, abs=1e-6)
+        assert M.orientation_error_deg(g, p) == pytest.approx(deg, abs=1e-6)
+    with pytest.raises(Exception, match="orientation_error_deg"):
+        M.orientation_error_deg(g, g[:10])
+
+
 def test_hsv_errors():
     g = np.array([[0.8, 0.2, 0.2], [0.2, 0.8, 0.2]])
     e = M.hsv_errors(g * 0.5, g)

@@ -425,7 +425,7 @@ def metrics(ctx: Context) -> dict[str, float] | None:
     what they read (`Context.per_frame`), so a report after a pose edit reads only the frames
     the edit refitted."""
     from tasks.body.export import shape_errors
-    from tasks.metrics import joint_angle_errors_deg, mask_iou, mpjpe, pa_mpjpe
+    from tasks.metrics import joint_angle_errors_deg, mask_iou, mpjpe, orientation_error_deg, pa_mpjpe
     from tasks.body.joints import MAJOR_JOINTS
     from tasks.synth.frame import BodyFrame, RestBody
 
@@ -462,7 +462,13 @@ def metrics(ctx: Context) -> dict[str, float] | None:
             v["mpjpe"] = float(mpjpe(body.joints, gt.joints))
             v["pa_mpjpe"] = float(pa_mpjpe(body.joints, gt.joints))
             v["angles"] = [float(a) for a in joint_angle_errors_deg(body.rotvecs, gt.rotvecs)]
+            if body.vertices.shape == gt.vertices.shape:  # the same mesh: which way the head faces
+                v["head_deg"] = orientation_error_deg(body.vertices[head], gt.vertices[head])
         return v
+
+    head = np.zeros(0, int)
+    if synth is not None:
+        head = np.flatnonzero(ctx.read(synth["rest"], RestBody).body_part == MAJOR_JOINTS.index("head"))
 
     per = ctx.per_frame("body-metrics", frames, refs, frame)
     iou_seg = [per[f]["iou_seg"] for f in frames]
@@ -508,6 +514,8 @@ def metrics(ctx: Context) -> dict[str, float] | None:
         "pa_mpjpe_mm": round(float(np.mean([per[f]["pa_mpjpe"] for f in frames])), 2),
         "mpjpe_mm_max": round(float(np.max(mp)), 2),
         "joint_angle_deg_mean": round(float(ang[:, 1:].mean()), 3),
+        **({"head_orientation_deg": round(float(np.mean([per[f]["head_deg"] for f in frames])), 2)}
+           if all("head_deg" in per[f] for f in frames) else {}),
         **{f"joint_angle_deg.{n}": round(float(ang[:, j].mean()), 3) for j, n in enumerate(MAJOR_JOINTS)},
         **shp,
     }

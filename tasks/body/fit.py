@@ -59,7 +59,7 @@ from schemas.errors import InputError
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.joints import INDEX, JOINT_LIMITS, MAJOR_JOINTS, PARENTS, J, joint_index, within_limits
-from tasks.body.keypoints import _HIP_JOINTS, _SHOULDER_JOINTS, HAND_LANDMARKS, Keypoints, KeypointTerms
+from tasks.body.keypoints import _HIP_JOINTS, _SHOULDER_JOINTS, HAND_LANDMARKS, Keypoints, KeypointTerms, face_points
 from tasks.body.model import LOCAL_CHANGE_RANGE, MICRO_CHANGES, PHENOTYPES, BodyModel, Pose, Shape
 from tasks.body.kernels import KernelPoser, PoseTerms
 from tasks.body.rig import Poser, Rig, RigParams, build_rig, surface_normals
@@ -155,6 +155,9 @@ class EnergyParams(TaskParams):
     hand_weight: float = Field(default=1.0, ge=0, description=(
         "beyond the thesis: weight of E_hand, the fitted hands' centres against the detected hands (the mean of "
         "each hand's index and pinky landmarks) [px per px², with E_kp's σ]; 0: off"))
+    face_weight: float = Field(default=1.0, ge=0, description=(
+        "beyond the thesis: weight of E_face, the fitted head's nose tip and ears against the detected ones "
+        "[px per px², with E_kp's σ]: the silhouette of a head barely shows which way it faces; 0: off"))
     keypoint_sigma: float = Field(default=10.0, gt=0, description="E_kp's robust scale σ [px at the fitting resolution]: a joint costs at most σ²")
     keypoint_min_visibility: float = Field(default=0.5, ge=0, le=1, description="landmarks the detector sees less surely than this are ignored")
     depth_weight: float = Field(default=3000.0, ge=0, description=(
@@ -405,6 +408,10 @@ class PoseEnergy:
         self.hand_offset = np.stack([
             rig.vertices[rig.body_part == j].astype(np.float64).mean(axis=0) - rig.heads[j].astype(np.float64)
             if (rig.body_part == j).any() else np.zeros(3) for j in self.hands])
+        # E_face: the nose tip and the ears, carried by the head
+        self.face_joint = INDEX["head"]
+        self.face_offset = (face_points(rig.vertices, rig.body_part, MAJOR_JOINTS.index("head"))
+                            - rig.heads[self.face_joint].astype(np.float64))
         self.lo = JOINT_LIMITS[:, :, 0].astype(np.float64)
         self.hi = JOINT_LIMITS[:, :, 1].astype(np.float64)
         w = np.ones(space.size)
@@ -415,7 +422,7 @@ class PoseEnergy:
         # and the terms over the joints and feet, in one more
         self.extras = PoseTerms(self.kernel, target.view, _CHEST, _ARMS, params.reach_behind, target.keypoints,
                                 self.hand_offset, self.hands, _HIP_JOINTS, _SHOULDER_JOINTS, self.feet, params.contact_m,
-                                params.balance_margin)
+                                params.balance_margin, self.face_joint, self.face_offset)
 
     def anchor(self, fit: PoseFit) -> FootAnchors:
         """Anchor E_contact at the feet of `fit`, the previous frame's pose (stood on the floor
@@ -470,10 +477,12 @@ class PoseEnergy:
             e += self.p.reach_weight * float(ex[0])
         kt = self.target.keypoints
         if kt is not None and (self.p.keypoint_weight > 0 or self.p.depth_weight > 0 or self.p.turn_weight > 0
-                               or self.p.lean_weight > 0 or self.p.hand_weight > 0):
+                               or self.p.lean_weight > 0 or self.p.hand_weight > 0 or self.p.face_weight > 0):
             e += self.p.keypoint_weight * float(ex[1]) + self.p.depth_weight * float(ex[2])
             if self.p.hand_weight > 0 and kt.hand_conf.any():
                 e += self.p.hand_weight * float(ex[3])
+            if self.p.face_weight > 0 and kt.face_conf.any():
+                e += self.p.face_weight * float(ex[13])
             if self.p.turn_weight > 0 or self.p.lean_weight > 0:
                 e += self.p.turn_weight * float(ex[4]) + self.p.lean_weight * float(ex[5])
         if self.space.floor and self.p.balance_weight > 0:

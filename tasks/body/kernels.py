@@ -311,6 +311,7 @@ def _kernels():
                    kpconf: wp.array(dtype=wp.float64), s2: wp.float64, didx: wp.array(dtype=wp.int32),
                    dneed: wp.array(dtype=wp.float64), dsign: wp.array(dtype=wp.float64), pairs: wp.array(dtype=wp.int32, ndim=2),
                    hoff: wp.array(dtype=wp.vec3d), huv: wp.array(dtype=wp.vec2d), hconf: wp.array(dtype=wp.float64),
+                   fj: int, foff: wp.array(dtype=wp.vec3d), fuv: wp.array(dtype=wp.vec2d), fconf: wp.array(dtype=wp.float64),
                    tlines: wp.array(dtype=wp.int32, ndim=2), twant: wp.array(dtype=wp.vec2d), tconf: wp.array(dtype=wp.float64),
                    lean: wp.vec3d, fstart: wp.array(dtype=wp.int32), fverts: wp.array(dtype=wp.int32),
                    contact_m: wp.float64, margin: wp.float64, pts: wp.array(dtype=wp.vec2d), hull: wp.array(dtype=wp.vec2d),
@@ -340,6 +341,10 @@ def _kernels():
                 j = pairs[2, h]
                 hands += robust(pixel(joints[j] + rot[j] * hoff[h], R, t, K), huv[h], hconf[h], s2)
             out[3] = hands
+            face = wp.float64(0.0)
+            for k in range(foff.shape[0]):
+                face += robust(pixel(joints[fj] + rot[fj] * foff[k], R, t, K), fuv[k], fconf[k], s2)
+            out[13] = face
             turn = wp.float64(0.0)
             for k in range(tlines.shape[0]):
                 ca = R * joints[tlines[k, 0]] + t
@@ -378,15 +383,18 @@ def _kernels():
 class PoseTerms:
     """The pose energy's terms over the joints and feet of the pose a `KernelPoser` last posed,
     in one kernel launch instead of some twenty numpy calls (tasks/body/fit.py `PoseEnergy.terms`):
-    `__call__` returns (13,) float64 - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean before
+    `__call__` returns (14,) float64 - E_reach, E_kp, E_depth, E_hand, E_turn, E_lean before
     their weights (as `reach_excess` and the `KeypointTerms` methods give them; 0 without
     keypoints), each foot's lowest height [m] (2) and floor-plane centre [m] (2 x 2), as
-    `foot_state` gives them, and E_balance before its weight [m] (`balance_excess` with
-    `contact_m` and `margin`; the pose must stand on the floor for it to mean anything).
+    `foot_state` gives them, E_balance before its weight [m] (`balance_excess` with
+    `contact_m` and `margin`; the pose must stand on the floor for it to mean anything), and
+    E_face (`KeypointTerms.face` of the points `face_offset` (3, 3) [m] carried by joint
+    `face_joint`).
     Agrees with the numpy terms to ~1e-12 (tested)."""
 
     def __init__(self, kernel: "KernelPoser", view, chest: int, arms, behind: float, keypoints, hand_offset: np.ndarray,
-                 hand_joints, hips, shoulders, feet: tuple[np.ndarray, np.ndarray], contact_m: float, margin: float) -> None:
+                 hand_joints, hips, shoulders, feet: tuple[np.ndarray, np.ndarray], contact_m: float, margin: float,
+                 face_joint: int, face_offset: np.ndarray) -> None:
         import warp as wp
 
         from tasks.body.keypoints import _KP_JOINTS
@@ -399,6 +407,7 @@ class PoseTerms:
             kpconf, kpuv, s2 = np.zeros(n), np.zeros((n, 2)), 1.0
             didx, dneed, dsign = np.zeros(0, i32), np.zeros(0), np.zeros(0)
             huv, hconf = np.zeros((2, 2)), np.zeros(2)
+            fuv, fconf = np.zeros((len(face_offset), 2)), np.zeros(len(face_offset))
             tlines, twant, tconf = np.zeros((0, 2), i32), np.zeros((0, 2)), np.zeros(0)
             lean = (0.0, 0.0, 0.0)
         else:
@@ -406,6 +415,7 @@ class PoseTerms:
             didx = np.asarray(kt.depth_idx, i32)
             dneed, dsign = np.asarray(kt.depth_need, np.float64), np.asarray(kt.depth_sign, np.float64)
             huv, hconf = np.asarray(kt.hand_uv, np.float64), np.asarray(kt.hand_conf, np.float64)
+            fuv, fconf = np.asarray(kt.face_uv, np.float64), np.asarray(kt.face_conf, np.float64)
             tlines = np.asarray([ab for ab, _, _ in kt.turn_lines], i32).reshape(-1, 2)
             twant = np.asarray([w for _, w, _ in kt.turn_lines], np.float64).reshape(-1, 2)
             tconf = np.asarray([c for _, _, c in kt.turn_lines], np.float64)
@@ -413,14 +423,15 @@ class PoseTerms:
             if lean[2] <= 0:
                 lean = (0.0, 0.0, 0.0)
         fstart = np.array([0, len(feet[0]), len(feet[0]) + len(feet[1])], i32)
-        self.out = np.zeros(13)
+        self.out = np.zeros(14)
         P = len(kernel.proxy)
         self._pts, self._hull = np.zeros((P, 2)), np.zeros((2 * P + 2, 2))  # the support polygon's scratch
         self._keep = keep = [np.ascontiguousarray(a) for a in (
             np.asarray(arms, i32).reshape(-1, 3), np.asarray(_KP_JOINTS, i32), kpuv, kpconf, didx, dneed, dsign,
             np.asarray([list(hips), list(shoulders), list(hand_joints)], i32), np.asarray(hand_offset, np.float64),
-            huv, hconf, tlines, twant, tconf, fstart, np.concatenate(feet).astype(i32))]
-        arms_, kpj, kpuv_, kpconf_, didx_, dneed_, dsign_, pairs, hoff, huv_, hconf_, tl, tw, tc, fs, fv = keep
+            huv, hconf, tlines, twant, tconf, fstart, np.concatenate(feet).astype(i32),
+            np.asarray(face_offset, np.float64).reshape(-1, 3), fuv, fconf)]
+        arms_, kpj, kpuv_, kpconf_, didx_, dneed_, dsign_, pairs, hoff, huv_, hconf_, tl, tw, tc, fs, fv, foff, fuv_, fconf_ = keep
 
         def arr(a, dtype):
             return wp.array(a, dtype=dtype, device="cpu", copy=False)
@@ -431,7 +442,8 @@ class PoseTerms:
             a_joints, a_GR, a_proxy, wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()), int(chest),
             arr(arms_, wp.int32), float(behind), arr(kpj, wp.int32), arr(kpuv_, v2), arr(kpconf_, wp.float64), float(s2),
             arr(didx_, wp.int32), arr(dneed_, wp.float64), arr(dsign_, wp.float64), arr(pairs, wp.int32), arr(hoff, v3),
-            arr(huv_, v2), arr(hconf_, wp.float64), arr(tl, wp.int32), arr(tw, v2), arr(tc, wp.float64), v3(*lean),
+            arr(huv_, v2), arr(hconf_, wp.float64), int(face_joint), arr(foff, v3), arr(fuv_, v2), arr(fconf_, wp.float64),
+            arr(tl, wp.int32), arr(tw, v2), arr(tc, wp.float64), v3(*lean),
             arr(fs, wp.int32), arr(fv, wp.int32), float(contact_m), float(margin), arr(self._pts, v2), arr(self._hull, v2),
             arr(self.out, wp.float64)])
 

@@ -76,6 +76,9 @@ _KP_JOINTS = np.asarray([INDEX[j] for j, _ in JOINT_LANDMARKS])
 HAND_LANDMARKS: tuple[tuple[str, tuple[str, str]], ...] = (
     ("wrist.L", ("left_index", "left_pinky")), ("wrist.R", ("right_index", "right_pinky")))
 _HAND_MARKS = np.asarray([[LANDMARKS.index(a), LANDMARKS.index(b)] for _, (a, b) in HAND_LANDMARKS])
+#: the landmarks E_face compares with points of the fitted head (`face_points`)
+FACE_LANDMARKS: tuple[str, ...] = ("nose", "left_ear", "right_ear")
+_FACE_MARKS = np.asarray([_LM[m] for m in FACE_LANDMARKS])
 _KP_MARKS = np.asarray([_LM[m] for _, m in JOINT_LANDMARKS])
 #: the subset whose depth relative to the hips E_depth orders (every pair but the hips)
 _DEPTH = np.asarray([k for k, (j, _) in enumerate(JOINT_LANDMARKS) if not j.startswith("upperleg01")])
@@ -110,8 +113,44 @@ class Keypoints:
                    found=False, frame=frame, width=width, height=height)
 
 
+#: where the detector's ears lie from the head's outermost vertex on each side [m]: (inward, forward, up),
+#: calibrated on `walk` (75 frames; for each landmark the head vertex whose projection lies nearest the detection,
+#: median over the frames; the two sides averaged)
+EAR_OFFSET = (0.020, 0.033, 0.0125)
+
+
+def face_points(vertices: np.ndarray, body_part: np.ndarray, head_part: int) -> np.ndarray:
+    """(3, 3) float64 rest positions [m] standing for FACE_LANDMARKS - the nose tip and the
+    left and right ear - from the vertices (V, 3) [m] whose body_part (V,) is `head_part`.
+    anny's rest frame: the body faces -Y, +X is the actor's left, +Z up. The nose tip is the
+    head's most forward vertex within 5 mm of its midline (the mean X of its vertices). The
+    detector's ear is not the head's outermost point (the rim of the ear) but EAR_OFFSET from
+    it, nearer the face. On yoga's true body the detector's nose lies 7.7 px (median, 1080p)
+    from the nose tip, its ears 14.0 and 10.2 px from these points (21.6 and 15.1 px from the
+    outermost vertices)."""
+    head = np.flatnonzero(np.asarray(body_part) == head_part)
+    if head.size < 3:
+        raise ValueError(f"face_points: the head (body part {head_part}) has {head.size} vertices, expected at least 3")
+    v = np.asarray(vertices, np.float64)[head]
+    off = np.abs(v[:, 0] - v[:, 0].mean())
+    mid = off <= max(0.005, off.min())
+    nose = v[mid][np.argmin(v[mid, 1])]
+    inward, forward, up = EAR_OFFSET
+    left = v[np.argmax(v[:, 0])] + [-inward, -forward, up]
+    right = v[np.argmin(v[:, 0])] + [inward, -forward, up]
+    return np.stack([nose, left, right])
+
+
 # --------------------------------------------------------------------------------------
 # the energy terms
+def face_uv(keypoints: Keypoints, min_visibility: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """The detected face, FACE_LANDMARKS order: ((3, 2) float64 [px, source resolution];
+    (3,) float64 visibility, 0 where it is below min_visibility or no person was found)."""
+    vis = np.asarray(keypoints.visibility, np.float64)[_FACE_MARKS]
+    conf = np.where(vis >= min_visibility, vis, 0.0) if keypoints.found else np.zeros(len(_FACE_MARKS))
+    return np.asarray(keypoints.uv, np.float64)[_FACE_MARKS], conf
+
+
 def hand_uv(keypoints: Keypoints, min_visibility: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """The detected hands, HAND_LANDMARKS order: ((2, 2) float64 [px, source resolution]: the
     mean of each hand's index and pinky landmarks; (2,) float64: the lower of their two
@@ -136,6 +175,8 @@ class KeypointTerms:
         self.s2 = float(sigma) ** 2
         hands, self.hand_conf = hand_uv(keypoints, min_visibility)
         self.hand_uv = hands * scale
+        face, self.face_conf = face_uv(keypoints, min_visibility)
+        self.face_uv = face * scale
         world = np.asarray(keypoints.world, np.float64)
         m = world[_KP_MARKS[_DEPTH], 2] - world[_HIP_MARKS, 2].mean()
         hips_seen = keypoints.found and bool((vis[_HIP_MARKS] >= min_visibility).all())
@@ -155,7 +196,7 @@ class KeypointTerms:
         c = float(vis[np.r_[_SHOULDER_MARKS, _HIP_MARKS]].min())
         if keypoints.found and c >= min_visibility and np.hypot(*d) >= turn_min:
             self.lean = (d / np.hypot(*d), c)
-        self.active = bool(self.conf.any() or self.hand_conf.any())
+        self.active = bool(self.conf.any() or self.hand_conf.any() or self.face_conf.any())
 
     def reprojection(self, joints_uv: np.ndarray) -> float:
         """E_kp [px²]: joints_uv (J, 3)->(J, 2) projections of all major joints [px, fitting res]."""
@@ -167,6 +208,12 @@ class KeypointTerms:
         [px, fitting res]."""
         d2 = ((np.asarray(hands_uv, np.float64) - self.hand_uv) ** 2).sum(axis=1)
         return float((self.hand_conf * self.s2 * d2 / (d2 + self.s2)).sum())
+
+    def face(self, face_uv: np.ndarray) -> float:
+        """E_face [px²]: face_uv (3, 2) projections of the fitted head's nose tip and ears
+        (`face_points`), FACE_LANDMARKS order [px, fitting res]."""
+        d2 = ((np.asarray(face_uv, np.float64) - self.face_uv) ** 2).sum(axis=1)
+        return float((self.face_conf * self.s2 * d2 / (d2 + self.s2)).sum())
 
     def depth_order(self, joints_depth: np.ndarray) -> float:
         """E_depth [m]: joints_depth (J,) camera depths of all major joints [m]."""
@@ -203,4 +250,5 @@ def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(keypoints.uv)[_KP_MARKS], np.asarray(keypoints.visibility)[_KP_MARKS] * keypoints.found
 
 
-__all__ = ["HAND_LANDMARKS", "JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "hand_uv", "joint_uv"]
+__all__ = ["FACE_LANDMARKS", "HAND_LANDMARKS", "JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "face_points", "face_uv", "hand_uv",
+           "joint_uv"]

@@ -7,6 +7,7 @@ from tasks.metrics.core import (
     light_direction_error_deg,
     mask_iou,
     mpjpe,
+    orientation_error_deg,
     pa_mpjpe,
     psnr,
     ssim,
@@ -16,5 +17,5 @@ from tasks.metrics.core import (
 
 __all__ = [
     "boundary_f", "hsv_errors", "joint_angle_errors_deg", "light_direction_error_deg", "mask_iou",
-    "mpjpe", "pa_mpjpe", "psnr", "ssim", "vertex_error", "white_balanced",
+    "mpjpe", "orientation_error_deg", "pa_mpjpe", "psnr", "ssim", "vertex_error", "white_balanced",
 ]

@@ -66,17 +66,32 @@ def mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(pred, float) - np.asarray(gt, float), axis=-1).mean() * 1000)
 
 
+def _kabsch(X0: np.ndarray, Y0: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rotation R (3, 3) minimising |X0 R - Y0| for centred (P, 3) point sets, and the
+    least-squares scale that goes with it."""
+    U, S, Vt = np.linalg.svd(X0.T @ Y0)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ D @ Vt, float((S * np.diag(D)).sum() / max((X0**2).sum(), 1e-12))
+
+
 def procrustes(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """`pred` (J, 3) moved by the similarity (scale, rotation, translation) that best fits `gt`."""
     X, Y = np.asarray(pred, float), np.asarray(gt, float)
     mx, my = X.mean(0), Y.mean(0)
     X0, Y0 = X - mx, Y - my
-    U, S, Vt = np.linalg.svd(X0.T @ Y0)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    scale = (S * np.diag(D)).sum() / max((X0**2).sum(), 1e-12)
+    R, scale = _kabsch(X0, Y0)
     return scale * X0 @ R + my
+
+
+def orientation_error_deg(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Angle [deg] of the rotation that best aligns the (P, 3) points `pred` with the same
+    points `gt` (both centred first): how far a rigid part (a head) is turned from the truth,
+    wherever it is."""
+    _same_shape(pred, gt, "orientation_error_deg")
+    X, Y = np.asarray(pred, float), np.asarray(gt, float)
+    R, _ = _kabsch(X - X.mean(0), Y - Y.mean(0))
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def pa_mpjpe(pred: np.ndarray, gt: np.ndarray) -> float:
