@@ -398,6 +398,25 @@ def test_face_term_turns_the_head_towards_the_detected_face(rig):
     with_face, without = fitted_turn(1.0), fitted_turn(0.0)
     assert with_face < 8 < 25 < without, (with_face, without)  # measured 2.6 and 66 degrees
 
+    # the realignment turns the head of a filtered pose (the chains fit without E_face); without
+    # the landmarks, or at weight 0, it leaves the head as the sweep has it
+    from tasks.body.fit import PoseFit
+    from tasks.body.realign import RealignParams, realign_pose
+
+    t0, r_start = space.to_pose(start, 0.0)
+    filtered = PoseFit(root_translation=t0.astype(np.float32), rotvecs=r_start.astype(np.float32), frame=0, energy=0, e_s=0,
+                       e_t=0, e_i=0, iou=0.0, evaluations=10, seconds=1.0)
+    rp = RealignParams(fit=PoseFitParams(frame=0, energy=params), evals=24, move_m=0.5)
+
+    def realigned_turn(p, keypoints) -> float:
+        fit = realign_pose(rig, mask, cam, filtered, p, keypoints=keypoints)
+        got = poser.pose(fit.root_translation.astype(np.float64), fit.rotvecs.astype(np.float64)).rot[h]
+        return float(np.degrees((Rotation.from_matrix(got) * Rotation.from_matrix(posed.rot[h]).inv()).magnitude()))
+
+    turned, off, blind = (realigned_turn(rp, seen), realigned_turn(rp.model_copy(update={"face_weight": 0.0}), seen),
+                          realigned_turn(rp, None))
+    assert turned < 8 < 25 < min(off, blind), (turned, off, blind)
+
 
 def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
     """E_shape's keypoint term: zero at the true shape, and growing as a longer thigh on a shorter

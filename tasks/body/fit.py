@@ -155,9 +155,12 @@ class EnergyParams(TaskParams):
     hand_weight: float = Field(default=1.0, ge=0, description=(
         "beyond the thesis: weight of E_hand, the fitted hands' centres against the detected hands (the mean of "
         "each hand's index and pinky landmarks) [px per px², with E_kp's σ]; 0: off"))
-    face_weight: float = Field(default=1.0, ge=0, description=(
+    face_weight: float = Field(default=0.0, ge=0, description=(
         "beyond the thesis: weight of E_face, the fitted head's nose tip and ears against the detected ones "
-        "[px per px², with E_kp's σ]: the silhouette of a head barely shows which way it faces; 0: off"))
+        "[px per px², with E_kp's σ]: the silhouette of a head barely shows which way it faces. 0 (off) in the "
+        "chains: with it at 1 in every fit (and the neck and head a block of their own) yoga's head came within "
+        "12.0 deg of the truth, but the chains took another path (MPJPE 60.8 -> 81.6 mm, IoU 0.923 -> 0.911); "
+        "the realignment turns the head instead (tasks/body/realign.py, RealignParams.face_weight)"))
     keypoint_sigma: float = Field(default=10.0, gt=0, description="E_kp's robust scale σ [px at the fitting resolution]: a joint costs at most σ²")
     keypoint_min_visibility: float = Field(default=0.5, ge=0, le=1, description="landmarks the detector sees less surely than this are ignored")
     depth_weight: float = Field(default=3000.0, ge=0, description=(

@@ -5,7 +5,7 @@ behind it, nor which way the body turns about the vertical. MediaPipe's BlazePos
 landmarker whose model ships inside the `mediapipe` 0.10.14 wheel; nothing is downloaded)
 finds 33 landmarks per frame: image positions with a visibility, and hip-centred 3D positions
 in metres in the camera's axes ("world landmarks": x right, y down, z away from the camera).
-Five terms use them:
+Six terms use them:
 
 - E_kp (2D): Σ_j c_j σ² d_j² / (d_j² + σ²) over the shoulders, elbows, wrists, hips, knees
   and ankles, d_j the distance [px at the fitting resolution] between the fitted joint's
@@ -39,6 +39,15 @@ Five terms use them:
   lay 12-17 px (median, 1080p) from the true one, the fitted one 34-75 px where its wrist
   bent away; with E_hand at weight 1, 3-26 px (MPJPE 83.6 -> 79.1 mm; weight 2: 90.3 mm;
   the hand's offset from the wrist in place of its position, weight 2: 94.5 mm).
+
+- E_face (2D): E_kp's Geman-McClure cost for the nose and both ears (FACE_LANDMARKS), d the
+  distance between the detected landmark and a point carried by the fitted head
+  (`face_points`: the nose tip, and a point beside each ear where the detector puts it). A
+  head's silhouette barely shows which way it faces; the pose space fits the neck and head as
+  a block of their own (tasks/body/space.py), so the few evaluations of the torso's sixteen
+  parameters are not all that turns it. The ears pin the turn about the vertical, which the
+  eyes, 3 cm either side of the nose, did not (an earlier E_face on the nose and eyes, inside
+  the torso's block: yoga's head 32 -> 28 deg from the truth).
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 

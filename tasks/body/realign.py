@@ -8,6 +8,14 @@ the feet's contact anchors measured from the filtered pose, so the silhouette is
 where the mean cost it; and it moves no joint further than `RealignParams.move_m` from the
 filtered pose, so the filter's work (no joint jumping between frames) stays done.
 
+Then, where the frame has the detector's landmarks, the neck and head alone are refitted with
+E_face (tasks/body/keypoints.py: the detected nose and ears against the fitted head's) and no
+smoothing term: a head's silhouette barely shows which way it faces, and the chains, fitted
+without E_face, leave it where the torso's few evaluations turned it (yoga: 37 deg from the
+truth on average). The chains themselves stay without E_face: with it in every fit they took
+another path (EnergyParams.face_weight), while here each frame's head is turned on its own and
+the rest of the body keeps its track.
+
 It is a node of its own, after the filter, so that changing it recomputes only it and what
 reads the body, never the chains before it.
 """
@@ -37,6 +45,10 @@ class RealignParams(TaskParams):
     move_m: float = Field(default=0.05, gt=0, description=(
         "[m] no joint moves further than this from the filtered pose: where the refit would, the pose goes 3/4, "
         "1/2 or 1/4 of the way, or keeps the filtered pose"))
+    face_weight: float = Field(default=1.0, ge=0, description=(
+        "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit"))
+    head_evals: int = Field(default=60, ge=4, description="energy evaluations of the head's refit (after a compass search)")
+    head_probe_rad: float = Field(default=0.25, ge=0, description="the head refit's compass-search step [rad] (0: none)")
 
 
 @task(version=1)
@@ -58,8 +70,27 @@ def realign_pose(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, param
         if float(np.linalg.norm(en.pose(xp)[3].joints - start, axis=1).max()) <= params.move_m:
             x = xp
             break
-    r = _result(en, x, params.fit.frame, en.evals, time.perf_counter() - t0)
-    return replace(r, evaluations=fit.evaluations + en.evals, seconds=round(r.seconds + fit.seconds, 3))
+    evals = en.evals
+    if params.face_weight > 0 and keypoints is not None:
+        x, n = _refit_head(rig, mask, camera, fit, fp, keypoints, x, params)
+        evals += n
+    r = _result(en, x, params.fit.frame, evals, time.perf_counter() - t0)
+    return replace(r, evaluations=fit.evaluations + evals, seconds=round(r.seconds + fit.seconds, 3))
+
+
+def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: PoseFitParams, keypoints: Keypoints,
+                x: np.ndarray, params: RealignParams) -> tuple[np.ndarray, int]:
+    """Parameters x with the neck's and head's refitted under E_pose + E_face (no smoothing
+    term), and the evaluations it took; x itself where the detector saw no face."""
+    hp = fp.model_copy(update={"energy": fp.energy.model_copy(update={"face_weight": params.face_weight}),
+                               "block_evals": params.head_evals, "probe_rad": params.head_probe_rad})
+    en, _ = _frame_energy(rig, mask, camera, fit, hp, None, keypoints)
+    kt = en.target.keypoints
+    if kt is None or not kt.face_conf.any():
+        return x, 0
+    en.x_ref = None  # the filtered head is the one to correct
+    free = {*en.space.indices("neck01"), *en.space.indices("head")} - set(en.fixed)
+    return optimise_pose(en, x, hp, free=free), en.evals
 
 
 __all__ = ["RealignParams", "realign_pose"]

@@ -151,9 +151,6 @@ def make_space(heads: np.ndarray, floor: bool) -> PoseSpace:
         # the clavicles with the torso, after the arms: in an arm's block a shrug stood in for
         # raising the arm (similar silhouettes, the shoulder joint 5-10 cm off)
         "torso": span("lumbar", "thoracic", "neck", "head", "clavicle.L", "clavicle.R"),
-        # the neck and head again on their own: in the torso's 16 parameters its few evaluations barely turn the
-        # head, which the silhouette hardly sees and E_face (the detected nose and ears) does
-        "head": span("neck", "head"),
         "root": tuple(range(space.n_trans)) + span("root"),
     }
     missing = set(range(space.size)) - {i for b in blocks.values() for i in b}
