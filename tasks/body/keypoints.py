@@ -43,11 +43,11 @@ Six terms use them:
 - E_face (2D): E_kp's Geman-McClure cost for the nose and both ears (FACE_LANDMARKS), d the
   distance between the detected landmark and a point carried by the fitted head
   (`face_points`: the nose tip, and a point beside each ear where the detector puts it). A
-  head's silhouette barely shows which way it faces; the pose space fits the neck and head as
-  a block of their own (tasks/body/space.py), so the few evaluations of the torso's sixteen
-  parameters are not all that turns it. The ears pin the turn about the vertical, which the
-  eyes, 3 cm either side of the nose, did not (an earlier E_face on the nose and eyes, inside
-  the torso's block: yoga's head 32 -> 28 deg from the truth).
+  head's silhouette barely shows which way it faces. The ears pin the turn about the
+  vertical, which the eyes, 3 cm either side of the nose, did not (an earlier E_face on the
+  nose and eyes, in every fit: yoga's head 32 -> 28 deg from the truth). Off in the chains
+  (EnergyParams.face_weight, which says why); the realignment refits each frame's neck and
+  head with it (tasks/body/realign.py).
 
 The detector itself, a per-worker resource, is tasks/body/detector.py.
 

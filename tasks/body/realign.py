@@ -27,10 +27,12 @@ from dataclasses import replace
 
 import numpy as np
 from pydantic import Field
+from scipy.spatial.transform import Rotation
 
 from schemas.params import TaskParams
 from schemas.task import task
 from tasks.body.fit import PoseFit, PoseFitParams, _frame_energy, _result, optimise_pose
+from tasks.body.joints import INDEX
 from tasks.body.keypoints import Keypoints
 from tasks.body.rig import Rig
 from tasks.camera import Camera
@@ -47,8 +49,13 @@ class RealignParams(TaskParams):
         "1/2 or 1/4 of the way, or keeps the filtered pose"))
     face_weight: float = Field(default=1.0, ge=0, description=(
         "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit"))
-    head_evals: int = Field(default=60, ge=4, description="energy evaluations of the head's refit (after a compass search)")
+    head_evals: int = Field(default=30, ge=4, description="energy evaluations of the head's refit from each start (after a compass search)")
     head_probe_rad: float = Field(default=0.25, ge=0, description="the head refit's compass-search step [rad] (0: none)")
+    head_turns_deg: tuple[float, ...] = Field(default=(0.0, -45.0, 45.0, -90.0, 90.0), min_length=1, description=(
+        "the head refit starts from the head turned by each of these about its rest frame's vertical (Z) [deg] and "
+        "keeps the lowest energy: a head the chains left 60-90 deg off lies beyond what one simplex turns back "
+        "(13 frames of yoga's 55-199: from the realignment's head 48 deg from the truth on average, 34 deg with these "
+        "five starts at 30 evaluations each, 48 deg from the one start at 60)"))
 
 
 @task(version=1)
@@ -89,8 +96,24 @@ def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: Po
     if kt is None or not kt.face_conf.any():
         return x, 0
     en.x_ref = None  # the filtered head is the one to correct
-    free = {*en.space.indices("neck01"), *en.space.indices("head")} - set(en.fixed)
-    return optimise_pose(en, x, hp, free=free), en.evals
+    space = en.space
+    head = space.indices("head")
+    free = {*space.indices("neck01"), *head} - set(en.fixed)
+    if not set(head) <= free:  # a pinned head stays as it is turned
+        return optimise_pose(en, x, hp, free=free), en.evals
+    t, r = space.to_pose(x, 0.0)
+    best = None
+    for deg in params.head_turns_deg:
+        y = x.copy()
+        if deg:
+            turned = r.copy()
+            turned[INDEX["head"]] = (Rotation.from_rotvec([0.0, 0.0, np.radians(deg)]) * Rotation.from_rotvec(r[INDEX["head"]])).as_rotvec()
+            y[head] = space.from_pose(t, turned)[head]
+        y = optimise_pose(en, y, hp, free=free)
+        e = en(y)
+        if best is None or e < best[0]:
+            best = (e, y)
+    return best[1], en.evals
 
 
 __all__ = ["RealignParams", "realign_pose"]
