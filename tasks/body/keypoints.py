@@ -259,5 +259,5 @@ def joint_uv(keypoints: Keypoints) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(keypoints.uv)[_KP_MARKS], np.asarray(keypoints.visibility)[_KP_MARKS] * keypoints.found
 
 
-__all__ = ["FACE_LANDMARKS", "HAND_LANDMARKS", "JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "face_points", "face_uv", "hand_uv",
-           "joint_uv"]
+__all__ = ["FACE_LANDMARKS", "HAND_LANDMARKS", "JOINT_LANDMARKS", "KeypointTerms", "Keypoints", "LANDMARKS", "face_points",
+           "face_uv", "hand_uv", "joint_uv"]

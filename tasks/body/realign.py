@@ -49,7 +49,8 @@ class RealignParams(TaskParams):
         "1/2 or 1/4 of the way, or keeps the filtered pose"))
     face_weight: float = Field(default=1.0, ge=0, description=(
         "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit"))
-    head_evals: int = Field(default=30, ge=4, description="energy evaluations of the head's refit from each start (after a compass search)")
+    head_evals: int = Field(default=30, ge=4, description=(
+        "energy evaluations of the head's refit from each start (after a compass search)"))
     head_probe_rad: float = Field(default=0.25, ge=0, description="the head refit's compass-search step [rad] (0: none)")
     head_turns_deg: tuple[float, ...] = Field(default=(0.0, -45.0, 45.0, -90.0, 90.0), min_length=1, description=(
         "the head refit starts from the head turned by each of these about its rest frame's vertical (Z) [deg] and "
@@ -98,16 +99,15 @@ def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: Po
     en.x_ref = None  # the filtered head is the one to correct
     space = en.space
     head = space.indices("head")
-    free = {*space.indices("neck01"), *head} - set(en.fixed)
-    if not set(head) <= free:  # a pinned head stays as it is turned
-        return optimise_pose(en, x, hp, free=free), en.evals
+    free = {*space.indices("neck01"), *head}
     t, r = space.to_pose(x, 0.0)
     best = None
     for deg in params.head_turns_deg:
         y = x.copy()
         if deg:
             turned = r.copy()
-            turned[INDEX["head"]] = (Rotation.from_rotvec([0.0, 0.0, np.radians(deg)]) * Rotation.from_rotvec(r[INDEX["head"]])).as_rotvec()
+            turn = Rotation.from_rotvec([0.0, 0.0, np.radians(deg)])
+            turned[INDEX["head"]] = (turn * Rotation.from_rotvec(r[INDEX["head"]])).as_rotvec()
             y[head] = space.from_pose(t, turned)[head]
         y = optimise_pose(en, y, hp, free=free)
         e = en(y)
