@@ -152,21 +152,26 @@ def face_points(vertices: np.ndarray, body_part: np.ndarray, head_part: int) -> 
 
 # --------------------------------------------------------------------------------------
 # the energy terms
+def _seen(keypoints: Keypoints, marks: np.ndarray, min_visibility: float) -> np.ndarray:
+    """(K,) float64 visibility of landmarks `marks` (K,), or of the least visible of each row
+    of `marks` (K, M), 0 where it is below min_visibility or no person was found."""
+    vis = np.asarray(keypoints.visibility, np.float64)[marks]
+    if vis.ndim == 2:
+        vis = vis.min(axis=1)
+    return np.where(vis >= min_visibility, vis, 0.0) if keypoints.found else np.zeros(len(marks))
+
+
 def face_uv(keypoints: Keypoints, min_visibility: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """The detected face, FACE_LANDMARKS order: ((3, 2) float64 [px, source resolution];
     (3,) float64 visibility, 0 where it is below min_visibility or no person was found)."""
-    vis = np.asarray(keypoints.visibility, np.float64)[_FACE_MARKS]
-    conf = np.where(vis >= min_visibility, vis, 0.0) if keypoints.found else np.zeros(len(_FACE_MARKS))
-    return np.asarray(keypoints.uv, np.float64)[_FACE_MARKS], conf
+    return np.asarray(keypoints.uv, np.float64)[_FACE_MARKS], _seen(keypoints, _FACE_MARKS, min_visibility)
 
 
 def hand_uv(keypoints: Keypoints, min_visibility: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """The detected hands, HAND_LANDMARKS order: ((2, 2) float64 [px, source resolution]: the
     mean of each hand's index and pinky landmarks; (2,) float64: the lower of their two
     visibilities, 0 where it is below min_visibility or no person was found)."""
-    vis = np.asarray(keypoints.visibility, np.float64)[_HAND_MARKS].min(axis=1)
-    conf = np.where(vis >= min_visibility, vis, 0.0) if keypoints.found else np.zeros(len(_HAND_MARKS))
-    return np.asarray(keypoints.uv, np.float64)[_HAND_MARKS].mean(axis=1), conf
+    return np.asarray(keypoints.uv, np.float64)[_HAND_MARKS].mean(axis=1), _seen(keypoints, _HAND_MARKS, min_visibility)
 
 
 class KeypointTerms:
@@ -209,20 +214,22 @@ class KeypointTerms:
 
     def reprojection(self, joints_uv: np.ndarray) -> float:
         """E_kp [px²]: joints_uv (J, 3)->(J, 2) projections of all major joints [px, fitting res]."""
-        d2 = ((joints_uv[_KP_JOINTS] - self.uv) ** 2).sum(axis=1)
-        return float((self.conf * self.s2 * d2 / (d2 + self.s2)).sum())
+        return self._robust(joints_uv[_KP_JOINTS], self.uv, self.conf)
+
+    def _robust(self, got: np.ndarray, want: np.ndarray, conf: np.ndarray) -> float:
+        """Σ_k conf_k σ² d_k² / (d_k² + σ²), d_k the distance of got (K, 2) to want (K, 2) [px]."""
+        d2 = ((np.asarray(got, np.float64) - want) ** 2).sum(axis=1)
+        return float((conf * self.s2 * d2 / (d2 + self.s2)).sum())
 
     def hands(self, hands_uv: np.ndarray) -> float:
         """E_hand [px²]: hands_uv (2, 2) projections of the fitted hands' centres, left first
         [px, fitting res]."""
-        d2 = ((np.asarray(hands_uv, np.float64) - self.hand_uv) ** 2).sum(axis=1)
-        return float((self.hand_conf * self.s2 * d2 / (d2 + self.s2)).sum())
+        return self._robust(hands_uv, self.hand_uv, self.hand_conf)
 
     def face(self, face_uv: np.ndarray) -> float:
         """E_face [px²]: face_uv (3, 2) projections of the fitted head's nose tip and ears
         (`face_points`), FACE_LANDMARKS order [px, fitting res]."""
-        d2 = ((np.asarray(face_uv, np.float64) - self.face_uv) ** 2).sum(axis=1)
-        return float((self.face_conf * self.s2 * d2 / (d2 + self.s2)).sum())
+        return self._robust(face_uv, self.face_uv, self.face_conf)
 
     def depth_order(self, joints_depth: np.ndarray) -> float:
         """E_depth [m]: joints_depth (J,) camera depths of all major joints [m]."""
