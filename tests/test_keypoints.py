@@ -344,14 +344,32 @@ def test_face_points_sit_on_the_nose_and_beside_the_ears(rig):
         face_points(rig.vertices, rig.body_part, 99)
 
 
+def _with_face(rig, cam: Camera, r: np.ndarray) -> Keypoints:
+    """A perfect detector's landmarks of the body in pose r (root at the origin, stood on the
+    floor), with its nose and ears where the fitted head carries `face_points`."""
+    from tasks.body.joints import MAJOR_JOINTS
+    from tasks.body.keypoints import FACE_LANDMARKS, face_points
+    from tasks.body.rig import Poser
+
+    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    posed = Poser(rig).pose(np.zeros(3), r)
+    lift = np.array([0, 0, -posed.proxy[:, 2].min()])
+    h = INDEX["head"]
+    pts = face_points(rig.vertices, rig.body_part, MAJOR_JOINTS.index("head"))
+    uv_full, _ = cam.project(posed.joints[h] + (pts - rig.heads[h]) @ posed.rot[h].T + lift, 0)
+    marks, vis = kp.uv.copy(), kp.visibility.copy()
+    for m, at in zip(FACE_LANDMARKS, uv_full):
+        marks[LANDMARKS.index(m)] = at
+        vis[LANDMARKS.index(m)] = 0.99
+    return Keypoints(uv=marks, visibility=vis, world=kp.world, found=True, frame=0, width=cam.width, height=cam.height)
+
+
 def test_face_term_turns_the_head_towards_the_detected_face(rig):
     """A head turned to one side casts almost the silhouette of one turned as far to the
     other; E_face (the fitted nose tip and ears against the detected ones) tells them apart."""
     from scipy.spatial.transform import Rotation
 
     from tasks.body.fit import EnergyParams, PoseEnergy, PoseFitParams, Target, optimise_pose
-    from tasks.body.joints import MAJOR_JOINTS
-    from tasks.body.keypoints import FACE_LANDMARKS, face_points
     from tasks.body.rig import Poser
     from tasks.body.space import make_space
 
@@ -360,18 +378,9 @@ def test_face_term_turns_the_head_towards_the_detected_face(rig):
     r = np.zeros((J, 3))
     r[INDEX["head"]] = (0.0, 0.0, 0.7)  # turned 40 degrees about the vertical
     r = space.to_pose(space.from_pose(np.zeros(3), r), 0.0)[1]
-    kp = _landmarks(rig, cam, 0, np.zeros(3), r)
+    seen = _with_face(rig, cam, r)
     posed = poser.pose(np.zeros(3), r)
-    lift = np.array([0, 0, -posed.proxy[:, 2].min()])
     h = INDEX["head"]
-    pts = face_points(rig.vertices, rig.body_part, MAJOR_JOINTS.index("head"))
-    world = posed.joints[h] + (pts - rig.heads[h]) @ posed.rot[h].T + lift
-    uv_full, _ = cam.project(world, 0)
-    marks, vis = kp.uv.copy(), kp.visibility.copy()
-    for m, at in zip(FACE_LANDMARKS, uv_full):
-        marks[LANDMARKS.index(m)] = at
-        vis[LANDMARKS.index(m)] = 0.99
-    seen = Keypoints(uv=marks, visibility=vis, world=kp.world, found=True, frame=0, width=480, height=360)
     mask = _truth_mask(rig, cam, 0, np.zeros(3), r)
     params = EnergyParams(fit_height=360, lean_weight=0.0)
     x_true = space.from_pose(np.zeros(3), r)
@@ -417,6 +426,43 @@ def test_face_term_turns_the_head_towards_the_detected_face(rig):
                           realigned_turn(rp, None))
     assert turned < 8 < 25 < min(off, blind), (turned, off, blind)
 
+
+
+def test_head_refit_finds_a_nod_the_chains_missed(rig):
+    """realign_pose's head refit from its grid of nods and turns: a head nodded 60 deg
+    forward (neck and head) whose filtered pose holds it upright comes back to the nod, which
+    the refit from the filtered head alone stops short of (yoga's first bends)."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.body.fit import EnergyParams, PoseFit, PoseFitParams
+    from tasks.body.realign import RealignParams, realign_pose
+    from tasks.body.rig import Poser
+    from tasks.body.space import make_space
+
+    cam = _camera(480, 360)
+    poser, space = Poser(rig), make_space(rig.heads, floor=True)
+    r = np.zeros((J, 3))
+    r[INDEX["neck01"]] = (0.5, 0.0, 0.0)
+    r[INDEX["head"]] = (0.55, 0.0, 0.0)
+    r = space.to_pose(space.from_pose(np.zeros(3), r), 0.0)[1]
+    h = INDEX["head"]
+    truth = poser.pose(np.zeros(3), r).rot[h]
+    seen, mask = _with_face(rig, cam, r), _truth_mask(rig, cam, 0, np.zeros(3), r)
+    upright = r.copy()
+    upright[[INDEX["neck01"], h]] = 0.0
+    t0, r0 = space.to_pose(space.from_pose(np.zeros(3), upright), 0.0)
+    filtered = PoseFit(root_translation=t0.astype(np.float32), rotvecs=r0.astype(np.float32), frame=0, energy=0, e_s=0,
+                       e_t=0, e_i=0, iou=0.0, evaluations=10, seconds=1.0)
+    rp = RealignParams(fit=PoseFitParams(frame=0, energy=EnergyParams(fit_height=360, lean_weight=0.0)), evals=4, move_m=0.01)
+
+    def nod_error(p) -> float:
+        fit = realign_pose(rig, mask, cam, filtered, p, keypoints=seen)
+        got = poser.pose(fit.root_translation.astype(np.float64), fit.rotvecs.astype(np.float64)).rot[h]
+        return float(np.degrees((Rotation.from_matrix(got) * Rotation.from_matrix(truth).inv()).magnitude()))
+
+    grid = nod_error(rp)
+    alone = nod_error(rp.model_copy(update={"head_nods_deg": (0.0,), "head_turns_deg": (0.0,), "head_starts": 1}))
+    assert grid < 8 < 12 < alone, (grid, alone)  # measured 5.4 and 17.3 degrees
 
 def test_shape_keypoint_term_tells_where_the_knee_is(body, rig):
     """E_shape's keypoint term: zero at the true shape, and growing as a longer thigh on a shorter

@@ -12,7 +12,9 @@ Then, where the frame has the detector's landmarks, the neck and head alone are 
 E_face (tasks/body/keypoints.py: the detected nose and ears against the fitted head's) and no
 smoothing term: a head's silhouette barely shows which way it faces, and the chains, fitted
 without E_face, leave it where the torso's few evaluations turned it (yoga: 37 deg from the
-truth on average). The chains themselves stay without E_face: with it in every fit they took
+truth on average). The refit starts from the best few of a grid of nods and turns (63 seeds,
+one evaluation each): on yoga the chains leave the head nodded 40-50 deg too far forward
+through the first bends, beyond where the nose's robust cost pulls it back from one start. The chains themselves stay without E_face: with it in every fit they took
 another path (EnergyParams.face_weight), while here each frame's head is turned on its own and
 the rest of the body keeps its track.
 
@@ -27,7 +29,6 @@ from dataclasses import replace
 
 import numpy as np
 from pydantic import Field
-from scipy.spatial.transform import Rotation
 
 from schemas.params import TaskParams
 from schemas.task import task
@@ -47,16 +48,25 @@ class RealignParams(TaskParams):
     move_m: float = Field(default=0.05, gt=0, description=(
         "[m] no joint moves further than this from the filtered pose: where the refit would, the pose goes 3/4, "
         "1/2 or 1/4 of the way, or keeps the filtered pose"))
-    face_weight: float = Field(default=1.0, ge=0, description=(
-        "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit"))
+    face_weight: float = Field(default=3.0, ge=0, description=(
+        "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit. "
+        "On yoga (100 frames): 1.0 leaves the head 20.2 deg from the truth, 3.0 15.1 deg (silhouette IoU 0.9231 -> "
+        "0.9226), 10.0 16.2 deg (IoU 0.9210)"))
     head_evals: int = Field(default=30, ge=4, description=(
         "energy evaluations of the head's refit from each start (after a compass search)"))
     head_probe_rad: float = Field(default=0.25, ge=0, description="the head refit's compass-search step [rad] (0: none)")
-    head_turns_deg: tuple[float, ...] = Field(default=(0.0, -45.0, 45.0, -90.0, 90.0), min_length=1, description=(
-        "the head refit starts from the head turned by each of these about its rest frame's vertical (Z) [deg] and "
-        "keeps the lowest energy: a head the chains left 60-90 deg off lies beyond what one simplex turns back "
-        "(13 frames of yoga's 55-199: from the realignment's head 48 deg from the truth on average, 34 deg with these "
-        "five starts at 30 evaluations each, 48 deg from the one start at 60)"))
+    head_nods_deg: tuple[float, ...] = Field(default=(-80.0, -60.0, -40.0, -20.0, 0.0, 20.0, 40.0, 60.0, 80.0),
+                                             min_length=1, description=(
+        "the seeds' nods of the head (about the axis from ear to ear) [deg], each shared equally by the neck and the head"))
+    head_turns_deg: tuple[float, ...] = Field(default=(-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0), min_length=1,
+                                              description=(
+        "the seeds' turns of the head (about its vertical) [deg], each shared equally by the neck and the head: the "
+        "seeds are every nod with every turn, and the head_starts of them with the lowest energy are refitted"))
+    head_starts: int = Field(default=5, ge=1, description=(
+        "how many of the seeds are refitted (the lowest energies; the lowest after the refit is kept). On yoga "
+        "(100 frames, E_face at weight 3) the head 15.1 deg from the truth, against 20.9 deg from the head turned "
+        "about its vertical alone (0, +-45, +-90 deg): a head the chains left nodded 40-50 deg too far forward - a "
+        "silhouette barely shows it - lies beyond the nose's robust cost, so only a start near the nod reaches it"))
 
 
 @task(version=1)
@@ -89,7 +99,9 @@ def realign_pose(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, param
 def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: PoseFitParams, keypoints: Keypoints,
                 x: np.ndarray, params: RealignParams) -> tuple[np.ndarray, int]:
     """Parameters x with the neck's and head's refitted under E_pose + E_face (no smoothing
-    term), and the evaluations it took; x itself where the detector saw no face."""
+    term), and the evaluations it took; x itself where the detector saw no face. The starts are
+    the lowest-energy `head_starts` of the seeds (every nod of `head_nods_deg` with every turn of
+    `head_turns_deg`, one evaluation each, the earlier seed first on a tie)."""
     hp = fp.model_copy(update={"energy": fp.energy.model_copy(update={"face_weight": params.face_weight}),
                                "block_evals": params.head_evals, "probe_rad": params.head_probe_rad})
     en, _ = _frame_energy(rig, mask, camera, fit, hp, None, keypoints)
@@ -98,17 +110,26 @@ def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: Po
         return x, 0
     en.x_ref = None  # the filtered head is the one to correct
     space = en.space
-    head = space.indices("head")
-    free = {*space.indices("neck01"), *head}
+    neck, head = space.indices("neck01"), space.indices("head")
+    free = {*neck, *head}
+    j_neck, j_head = INDEX["neck01"], INDEX["head"]
     t, r = space.to_pose(x, 0.0)
-    best = None
-    for deg in params.head_turns_deg:
-        y = x.copy()
-        if deg:
+    seeds = []
+    for nod in params.head_nods_deg:
+        for turn in params.head_turns_deg:
+            # shared by the neck and the head: each can take about half of a large nod within its limits
+            half = np.radians([nod, 0.0, turn]) / 2
             turned = r.copy()
-            turn = Rotation.from_rotvec([0.0, 0.0, np.radians(deg)])
-            turned[INDEX["head"]] = (turn * Rotation.from_rotvec(r[INDEX["head"]])).as_rotvec()
-            y[head] = space.from_pose(t, turned)[head]
+            turned[j_neck] = r[j_neck] + half
+            turned[j_head] = r[j_head] + half
+            z = space.from_pose(t, turned)
+            y = x.copy()
+            y[neck] = z[neck]
+            y[head] = z[head]
+            seeds.append((en(y), len(seeds), y))
+    seeds.sort(key=lambda s: s[:2])
+    best = None
+    for _, _, y in seeds[: params.head_starts]:
         y = optimise_pose(en, y, hp, free=free)
         e = en(y)
         if best is None or e < best[0]:
