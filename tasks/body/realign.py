@@ -50,8 +50,8 @@ class RealignParams(TaskParams):
         "1/2 or 1/4 of the way, or keeps the filtered pose"))
     face_weight: float = Field(default=3.0, ge=0, description=(
         "E_face's weight in the head's refit after the sweep (EnergyParams.face_weight's units); 0: no head refit. "
-        "On yoga (100 frames): 1.0 leaves the head 20.2 deg from the truth, 3.0 15.1 deg (silhouette IoU 0.9231 -> "
-        "0.9226), 10.0 16.2 deg (IoU 0.9210)"))
+        "On yoga (100 frames, the default seeds): 1.0 leaves the head 20.2 deg from the truth at silhouette IoU 0.9231, "
+        "3.0 15.1 deg at 0.9226, 10.0 16.2 deg at 0.9210"))
     head_evals: int = Field(default=30, ge=4, description=(
         "energy evaluations of the head's refit from each start (after a compass search)"))
     head_probe_rad: float = Field(default=0.25, ge=0, description="the head refit's compass-search step [rad] (0: none)")
@@ -64,8 +64,8 @@ class RealignParams(TaskParams):
         "seeds are every nod with every turn, and the head_starts of them with the lowest energy are refitted"))
     head_starts: int = Field(default=5, ge=1, description=(
         "how many of the seeds are refitted (the lowest energies; the lowest after the refit is kept). On yoga "
-        "(100 frames, E_face at weight 3) the head 15.1 deg from the truth, against 20.9 deg from the head turned "
-        "about its vertical alone (0, +-45, +-90 deg): a head the chains left nodded 40-50 deg too far forward - a "
+        "(100 frames, E_face at weight 3) the head 15.1 deg from the truth, against 22.4 deg from five turns about "
+        "its vertical alone (0, +-45, +-90 deg; at weight 1, 21.1 deg at weight 3 on half the frames): a head the chains left nodded 40-50 deg too far forward - a "
         "silhouette barely shows it - lies beyond the nose's robust cost, so only a start near the nod reaches it"))
 
 
