@@ -427,7 +427,6 @@ def test_face_term_turns_the_head_towards_the_detected_face(rig):
     assert turned < 8 < 25 < min(off, blind), (turned, off, blind)
 
 
-
 def test_head_refit_finds_a_nod_the_chains_missed(rig):
     """realign_pose's head refit from its grid of nods and turns: a head nodded 60 deg
     forward (neck and head) whose filtered pose holds it upright comes back to the nod, which

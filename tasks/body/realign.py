@@ -14,9 +14,10 @@ smoothing term: a head's silhouette barely shows which way it faces, and the cha
 without E_face, leave it where the torso's few evaluations turned it (yoga: 37 deg from the
 truth on average). The refit starts from the best few of a grid of nods and turns (63 seeds,
 one evaluation each): on yoga the chains leave the head nodded 40-50 deg too far forward
-through the first bends, beyond where the nose's robust cost pulls it back from one start. The chains themselves stay without E_face: with it in every fit they took
-another path (EnergyParams.face_weight), while here each frame's head is turned on its own and
-the rest of the body keeps its track.
+through the first bends, beyond where the nose's robust cost pulls it back from one start.
+The chains themselves stay without E_face: with it in every fit they took another path
+(EnergyParams.face_weight), while here each frame's head is turned on its own and the rest of
+the body keeps its track.
 
 It is a node of its own, after the filter, so that changing it recomputes only it and what
 reads the body, never the chains before it.
@@ -65,8 +66,9 @@ class RealignParams(TaskParams):
     head_starts: int = Field(default=5, ge=1, description=(
         "how many of the seeds are refitted (the lowest energies; the lowest after the refit is kept). On yoga "
         "(100 frames, E_face at weight 3) the head 15.1 deg from the truth, against 22.4 deg from five turns about "
-        "its vertical alone (0, +-45, +-90 deg; at weight 1, 21.1 deg at weight 3 on half the frames): a head the chains left nodded 40-50 deg too far forward - a "
-        "silhouette barely shows it - lies beyond the nose's robust cost, so only a start near the nod reaches it"))
+        "its vertical alone (0, +-45, +-90 deg; at weight 1, 21.1 deg at weight 3 on half the frames): a head the "
+        "chains left nodded 40-50 deg too far forward - a silhouette barely shows it - lies beyond the nose's robust "
+        "cost, so only a start near the nod reaches it"))
 
 
 @task(version=1)
