@@ -183,8 +183,7 @@ class KeypointTerms:
     def __init__(self, keypoints: Keypoints, scale: float, sigma: float, min_visibility: float,
                  depth_min: float, depth_share: float, turn_min: float = 0.1) -> None:
         vis = np.asarray(keypoints.visibility, np.float64)
-        c = vis[_KP_MARKS] if keypoints.found else np.zeros(len(_KP_MARKS))
-        self.conf = np.where(c >= min_visibility, c, 0.0)
+        self.conf = _seen(keypoints, _KP_MARKS, min_visibility)
         self.uv = np.asarray(keypoints.uv, np.float64)[_KP_MARKS] * scale
         self.s2 = float(sigma) ** 2
         hands, self.hand_conf = hand_uv(keypoints, min_visibility)

@@ -112,27 +112,22 @@ def _refit_head(rig: Rig, mask: np.ndarray, camera: Camera, fit: PoseFit, fp: Po
         return x, 0
     en.x_ref = None  # the filtered head is the one to correct
     space = en.space
-    neck, head = space.indices("neck01"), space.indices("head")
-    free = {*neck, *head}
-    j_neck, j_head = INDEX["neck01"], INDEX["head"]
+    idx = space.indices("neck01") + space.indices("head")
+    joints = [INDEX["neck01"], INDEX["head"]]
     t, r = space.to_pose(x, 0.0)
     seeds = []
     for nod in params.head_nods_deg:
         for turn in params.head_turns_deg:
             # shared by the neck and the head: each can take about half of a large nod within its limits
-            half = np.radians([nod, 0.0, turn]) / 2
             turned = r.copy()
-            turned[j_neck] = r[j_neck] + half
-            turned[j_head] = r[j_head] + half
-            z = space.from_pose(t, turned)
+            turned[joints] += np.radians([nod, 0.0, turn]) / 2
             y = x.copy()
-            y[neck] = z[neck]
-            y[head] = z[head]
-            seeds.append((en(y), len(seeds), y))
-    seeds.sort(key=lambda s: s[:2])
+            y[idx] = space.from_pose(t, turned)[idx]
+            seeds.append((en(y), y))
+    seeds.sort(key=lambda s: s[0])  # stable: the earlier seed first on a tie
     best = None
-    for _, _, y in seeds[: params.head_starts]:
-        y = optimise_pose(en, y, hp, free=free)
+    for _, y in seeds[: params.head_starts]:
+        y = optimise_pose(en, y, hp, free=set(idx))
         e = en(y)
         if best is None or e < best[0]:
             best = (e, y)
