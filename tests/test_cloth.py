@@ -372,6 +372,45 @@ def test_strain_limiting_with_skin_planes_holds_both_and_skipping_settled_edges_
         lim(x, 4, near, np.zeros((3, 3)), up)
 
 
+def test_settling_takes_the_cloth_the_last_cap_pulled_into_the_body_back_out_within_the_cap():
+    """A sheet stretched 35 % over a sphere's cap: the cap at 14 % alone shortens it along the
+    chords, into the sphere; `settle` puts it back out, every edge still within the cap."""
+    import trimesh
+
+    from tasks.cloth.query import closest_points
+    from tasks.cloth.sim import StrainLimiter, _edges, settle
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    bv, bf = np.asarray(s.vertices), np.asarray(s.faces)
+    n = 16
+    g = np.stack(np.meshgrid(np.linspace(-0.12, 0.12, n), np.linspace(-0.12, 0.12, n), indexing="ij"), -1).reshape(-1, 2)
+    faces = np.array([[i * n + j, i * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)]
+                     + [[i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)])
+    flat = np.column_stack([g, np.full(len(g), 0.1)])
+    c = closest_points(bv, bf, flat, 1.0)
+    x = c.point + 0.002 * c.normal  # draped on the sphere, 2 mm out
+    rest = flat * [0.75, 0.75, 1.0]
+    e = _edges(faces)
+    rl = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    final, skin = StrainLimiter(e, rl * 1.14), StrainLimiter(e, rl * 1.10)
+
+    def inside(y):
+        q = closest_points(bv, bf, y, 0.05)
+        return int(((q.face >= 0) & (q.signed < 0)).sum())
+
+    def stretch(y):
+        return (np.linalg.norm(y[e[:, 0]] - y[e[:, 1]], axis=1) / rl - 1.0).max()
+
+    capped = final(x, 512).positions
+    assert inside(x) == 0 and stretch(x) > 0.3 and inside(capped) >= 10 and stretch(capped) <= 0.1402
+    out, rounds = settle(capped, bv, bf, skin, final, 0.002, 8, 512)
+    assert inside(out) == 0 and stretch(out) <= 0.1402 and 1 <= rounds < 8
+    # nothing inside: no round, the same positions; no rounds allowed: the same positions
+    again, none = settle(out, bv, bf, skin, final, 0.002, 8, 512)
+    assert none == 0 and np.array_equal(again, out)
+    assert np.array_equal(settle(capped, bv, bf, skin, final, 0.002, 0, 512)[0], capped)
+
+
 def test_the_sag_limiter_lifts_a_hanging_strip_from_the_top_down():
     """A hanging strip whose rows sag further the lower they hang (VBD's bias) comes back to
     much closer to its caps in one top-down pass; the top row stays; the same as the band-by-band
