@@ -372,13 +372,13 @@ def test_strain_limiting_with_skin_planes_holds_both_and_skipping_settled_edges_
         lim(x, 4, near, np.zeros((3, 3)), up)
 
 
-def test_settling_takes_the_cloth_the_last_cap_pulled_into_the_body_back_out_within_the_cap():
+def test_relaxing_takes_the_cloth_the_last_cap_pulled_into_the_body_back_out_within_the_cap():
     """A sheet stretched 35 % over a sphere's cap: the cap at 14 % alone shortens it along the
-    chords, into the sphere; `settle` puts it back out, every edge still within the cap."""
+    chords, into the sphere; `relax_out` puts it back out, every edge still within the cap."""
     import trimesh
 
     from tasks.cloth.query import closest_points
-    from tasks.cloth.sim import StrainLimiter, _edges, settle
+    from tasks.cloth.sim import StrainLimiter, _edges, relax_out
 
     s = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
     bv, bf = np.asarray(s.vertices), np.asarray(s.faces)
@@ -403,12 +403,12 @@ def test_settling_takes_the_cloth_the_last_cap_pulled_into_the_body_back_out_wit
 
     capped = final(x, 512).positions
     assert inside(x) == 0 and stretch(x) > 0.3 and inside(capped) >= 10 and stretch(capped) <= 0.1402
-    out, rounds = settle(capped, bv, bf, skin, final, 0.002, 8, 512)
+    out, rounds = relax_out(capped, bv, bf, skin, final, 0.002, 8, 512)
     assert inside(out) == 0 and stretch(out) <= 0.1402 and 1 <= rounds < 8
     # nothing inside: no round, the same positions; no rounds allowed: the same positions
-    again, none = settle(out, bv, bf, skin, final, 0.002, 8, 512)
+    again, none = relax_out(out, bv, bf, skin, final, 0.002, 8, 512)
     assert none == 0 and np.array_equal(again, out)
-    assert np.array_equal(settle(capped, bv, bf, skin, final, 0.002, 0, 512)[0], capped)
+    assert np.array_equal(relax_out(capped, bv, bf, skin, final, 0.002, 0, 512)[0], capped)
 
 
 def test_the_sag_limiter_lifts_a_hanging_strip_from_the_top_down():

@@ -104,7 +104,7 @@ class SimParams(TaskParams):
     push_gap: float | None = Field(default=0.002, ge=0, description=(
         "after each substep, garment vertices the solver left inside the body are put back on the skin this far out [m], "
         "their velocity into the skin removed (None: off)"))
-    settle_cycles: int = Field(default=8, ge=0, le=1000, description=(
+    relax_rounds: int = Field(default=8, ge=0, le=1000, description=(
         "after a frame's last substep (and after a crossfade), with the body held still, rounds of the three passes (the "
         "limiter at `strain_limit` against the skin's planes, the push out, the cap at `strain_final`) while a garment "
         "vertex is still inside the body (0: none). On the fitted yoga, where the fitted upper arm presses 1-7 mm into "
@@ -112,7 +112,7 @@ class SimParams(TaskParams):
         "vertices inside a crossfaded frame with one round; 8 rounds left 0.18 % (0.4 s), 3 left 0.60 %. Over the whole "
         "sequence 8 rounds took the worst frame from 1.21 % to 0.73 % (on the true body 0.26 % to 0.14 %) for 3 % more "
         "simulation time; a pinch they do not clear stays within the cap, flagged if over `max_inside_frac`"))
-    settle_iterations: int = Field(default=512, ge=1, le=10000, description="Gauss-Seidel sweeps of each strain pass of those rounds at most")
+    relax_iterations: int = Field(default=512, ge=1, le=10000, description="Gauss-Seidel sweeps of each strain pass of those rounds at most")
     air_damping: float = Field(default=0.0, ge=0, description="velocity damping per second while draping (0: none)")
     # quality thresholds
     max_inside_frac: float = Field(default=0.01, ge=0, le=1, description="a frame with more garment vertices inside the body is flagged")
@@ -238,8 +238,8 @@ class _Sim:
         self.limiter = StrainLimiter(self.dir_edges[: len(e)], rl[: len(e)] * (1.0 + (params.strain_limit or 0.0)))
         self.final = _final_limiter(garment, params.strain_final) if params.strain_final is not None else None
         self.final_iterations = params.final_iterations
-        self.settle_cycles = params.settle_cycles if None not in (params.push_gap, params.strain_limit, params.strain_final) else 0
-        self.settle_iterations = params.settle_iterations
+        self.relax_rounds = params.relax_rounds if None not in (params.push_gap, params.strain_limit, params.strain_final) else 0
+        self.relax_iterations = params.relax_iterations
 
     def hold_up(self, x: np.ndarray) -> np.ndarray:
         """Directional strain limiting against gravity's sag: vertices taken from the highest
@@ -324,7 +324,7 @@ class _Sim:
         vertex's speed at the end [m/s]. After every solver step: the top-down sag limiter, the
         motion constraints, strain limiting against the skin's tangent planes, vertices still
         inside the body put back on the skin, then the edges still beyond `strain_final`
-        shortened to it; after the last one, `settle` with the body at body1."""
+        shortened to it; after the last one, `relax_out` with the body at body1."""
         import warp as wp
 
         self.s0.particle_q.assign(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=self.device))
@@ -360,9 +360,9 @@ class _Sim:
             self.s0.particle_qd.assign(qd.astype(np.float32))
         xo = self.s0.particle_q.numpy().astype(np.float32)
         vo = self.s0.particle_qd.numpy().astype(np.float32)
-        if self.settle_cycles:  # its moves are position corrections, like the pushes: no velocity
-            xs, _ = settle(xo, b1, self.body_faces, self.limiter, self.final, self.push_gap, self.settle_cycles,
-                           self.settle_iterations)
+        if self.relax_rounds:  # its moves are position corrections, like the pushes: no velocity
+            xs, _ = relax_out(xo, b1, self.body_faces, self.limiter, self.final, self.push_gap, self.relax_rounds,
+                              self.relax_iterations)
             xo = xs.astype(np.float32)
         top = float(np.sqrt((vo.astype(np.float64) ** 2).sum(1).max())) if len(vo) else 0.0
         return xo, vo, top
@@ -595,7 +595,7 @@ def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: 
     return StrainLimiter(edges, cap)(x, iterations).positions
 
 
-def settle(x: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, skin: StrainLimiter, final: StrainLimiter,
+def relax_out(x: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, skin: StrainLimiter, final: StrainLimiter,
            gap: float, cycles: int, iterations: int) -> tuple[np.ndarray, int]:
     """Garment positions x (N, 3) [m] on a body held still (vertices (V, 3) [m], faces (F, 3)):
     while a vertex is inside the body, at most `cycles` rounds of `skin` (the strain limiter at
@@ -797,7 +797,7 @@ class CrossfadeParams(TaskParams):
 
 
 def _final_limiter(garment: Garment, strain: float) -> "StrainLimiter":
-    """A strain limiter for `garment` (the last pass's, or `settle`'s working one): every edge
+    """A strain limiter for `garment` (the last pass's, or `relax_out`'s working one): every edge
     capped at (1 + strain) x rest."""
     e = _edges(garment.faces)
     rest = garment.vertices.astype(np.float64)
@@ -814,7 +814,7 @@ def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig
     more stretched of the two states (every edge vector is the same mix of theirs), but where
     the windows' garments lie on either side of a limb it lies inside, and the push out
     stretched the edges of the vertices it moved (on yoga, up to 37 % on the true body); then
-    `settle` on the body, as after a frame's last substep (where the two garments lay on either
+    `relax_out` on the body, as after a frame's last substep (where the two garments lay on either
     side of a pinch, the cap pulls the mix back into it). Quality checks as for a simulated
     frame, without the kinetic-energy spike test (the mix has no predecessor of its own)."""
     n = garment.vertices.shape
@@ -836,9 +836,9 @@ def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig
     if sim.strain_final is not None:
         final = _final_limiter(garment, sim.strain_final)
         x = final(x, params.final_iterations).positions
-        if sim.settle_cycles and gap is not None and sim.strain_limit is not None:
-            x, _ = settle(x, b, rig.faces, _final_limiter(garment, sim.strain_limit), final, gap, sim.settle_cycles,
-                          sim.settle_iterations)
+        if sim.relax_rounds and gap is not None and sim.strain_limit is not None:
+            x, _ = relax_out(x, b, rig.faces, _final_limiter(garment, sim.strain_limit), final, gap, sim.relax_rounds,
+                             sim.relax_iterations)
     speed = float(np.sqrt((v ** 2).sum(1).max())) if len(v) else 0.0
     return assess(garment, x, v, b, rig.faces, params.frame, None, speed, params.sim)
 
@@ -877,4 +877,4 @@ def simulate_frame(state: ClothState, garment: Garment, rig: Rig, before: PosedB
 
 
 __all__ = ["ClothEngine", "ClothState", "CrossfadeParams", "PosedBody", "DrapeParams", "crossfade", "pose_in", "settle_at_rest", "EngineConfig", "SimParams", "SimulationExploded", "assess", "drape",
-           "StrainLimiter", "edge_stretch", "hold_up", "limit_strain", "load_cloth_engine", "settle", "simulate_frame", "vertex_masses"]
+           "StrainLimiter", "edge_stretch", "hold_up", "limit_strain", "load_cloth_engine", "relax_out", "simulate_frame", "vertex_masses"]
