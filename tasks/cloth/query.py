@@ -86,10 +86,17 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
     if len(p) == 0:
         z = np.zeros((0, 3))
         return Closest(z, np.zeros(0), z, np.zeros(0, np.int64))
-    dev = "cpu"
-    wv = wp.array(v, dtype=wp.vec3, device=dev)
-    wi = wp.array(f.ravel(), dtype=wp.int32, device=dev)
-    return query_mesh(wp.Mesh(points=wv, indices=wi), p, radius)
+    return query_mesh(warp_mesh(v, f), p, radius)
+
+
+def warp_mesh(vertices: np.ndarray, faces: np.ndarray):
+    """A warp Mesh (its BVH built once) of vertices (V, 3) [m] and faces (F, 3), for repeated
+    `query_mesh` calls against the same surface."""
+    import warp as wp
+
+    v = np.ascontiguousarray(vertices, np.float32)
+    f = np.ascontiguousarray(faces, np.int32)
+    return wp.Mesh(points=wp.array(v, dtype=wp.vec3, device="cpu"), indices=wp.array(f.ravel(), dtype=wp.int32, device="cpu"))
 
 
 def query_mesh(mesh, points: np.ndarray, radius: float = 1.0) -> Closest:
@@ -112,4 +119,4 @@ def query_mesh(mesh, points: np.ndarray, radius: float = 1.0) -> Closest:
                    out_n.numpy().astype(np.float64), out_f.numpy().astype(np.int64))
 
 
-__all__ = ["Closest", "closest_points", "query_mesh", "quiet_warp"]
+__all__ = ["Closest", "closest_points", "query_mesh", "quiet_warp", "warp_mesh"]

@@ -45,7 +45,7 @@ from schemas.task import task
 from tasks.body.joints import INDEX
 from tasks.body.rig import Poser, Rig
 from tasks.cloth.garment import Garment, vertex_normals
-from tasks.cloth.query import closest_points, query_mesh, quiet_warp
+from tasks.cloth.query import Closest, closest_points, query_mesh, quiet_warp, warp_mesh
 
 log = logging.getLogger(__name__)
 
@@ -275,11 +275,9 @@ class _Sim:
         """Garment vertices inside the body (pinched in an armpit, or pulled in by the strain
         limiter) put back on the skin `push_gap` out, their velocity into the skin removed; in place."""
         c = query_mesh(self.wmesh, x, radius=0.05)
-        inside = (c.face >= 0) & (c.signed < 0)
+        inside = _onto_skin(x, c, self.push_gap)
         if inside.any():
-            nrm = c.normal[inside]
-            x[inside] = c.point[inside] + self.push_gap * nrm
-            _no_velocity_into_skin(v, inside, nrm, vel[inside_body(c, inside, self.body_faces)])
+            _no_velocity_into_skin(v, inside, c.normal[inside], vel[inside_body(c, inside, self.body_faces)])
 
     def anchors(self, body: np.ndarray) -> np.ndarray:
         """(N, 3) float64: where each garment vertex sits on the body `body` (V, 3) as it sat on
@@ -596,27 +594,33 @@ def limit_strain(x: np.ndarray, edges: np.ndarray, cap: np.ndarray, iterations: 
 
 
 def relax_out(x: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, skin: StrainLimiter, final: StrainLimiter,
-           gap: float, cycles: int, iterations: int) -> tuple[np.ndarray, int]:
+              gap: float, rounds: int, iterations: int) -> tuple[np.ndarray, int]:
     """Garment positions x (N, 3) [m] on a body held still (vertices (V, 3) [m], faces (F, 3)):
-    while a vertex is inside the body, at most `cycles` rounds of `skin` (the strain limiter at
+    while a vertex is inside the body, at most `rounds` rounds of `skin` (the strain limiter at
     the working cap) against the tangent planes of the skin within 5 cm, the vertices still
     inside put back on the skin `gap` [m] out, and `final` (the cap no edge may end beyond),
     each limiter at most `iterations` sweeps. Returns (positions (N, 3) float64, rounds run).
     Every round ends with `final`, so the result is never stretched beyond it; what it
     removes is the cloth the last cap pulled back into a pinch."""
     x = np.asarray(x, np.float64)
-    b = np.asarray(body_vertices, np.float64)
-    for k in range(cycles):
-        c = closest_points(b, body_faces, x, radius=0.05)
+    mesh = warp_mesh(body_vertices, body_faces)  # the body is still: one BVH for every query
+    for k in range(rounds):
+        c = query_mesh(mesh, x, radius=0.05)
         if not ((c.face >= 0) & (c.signed < 0)).any():
             return x, k
         near = np.flatnonzero(c.face >= 0)
         x = skin(x, iterations, near, c.point[near], c.normal[near], gap).positions
-        c = closest_points(b, body_faces, x, radius=0.05)
-        inside = (c.face >= 0) & (c.signed < 0)
-        x[inside] = c.point[inside] + gap * c.normal[inside]
+        _onto_skin(x, query_mesh(mesh, x, radius=0.05), gap)
         x = final(x, iterations).positions
-    return x, cycles
+    return x, rounds
+
+
+def _onto_skin(x: np.ndarray, c: Closest, gap: float) -> np.ndarray:
+    """The vertices of x (N, 3) [m] that `c` (their closest body points) finds inside the body
+    put on the skin `gap` [m] out along its normal, in place; returns which (N,) bool."""
+    inside = (c.face >= 0) & (c.signed < 0)
+    x[inside] = c.point[inside] + gap * c.normal[inside]
+    return inside
 
 
 def _no_velocity_into_skin(v: np.ndarray, sel: np.ndarray, normal: np.ndarray, skin_vel: np.ndarray) -> None:
@@ -829,9 +833,7 @@ def crossfade(earlier: ClothState, later: ClothState, garment: Garment, rig: Rig
     v = (1.0 - w) * earlier.velocities.astype(np.float64) + w * later.velocities.astype(np.float64)
     gap = params.sim.push_gap
     if gap is not None:
-        c = closest_points(b, rig.faces, x, radius=0.05)
-        inside = (c.face >= 0) & (c.signed < 0)
-        x[inside] = c.point[inside] + gap * c.normal[inside]
+        _onto_skin(x, closest_points(b, rig.faces, x, radius=0.05), gap)
     sim = params.sim
     if sim.strain_final is not None:
         final = _final_limiter(garment, sim.strain_final)
