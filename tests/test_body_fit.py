@@ -87,6 +87,51 @@ def test_proxy_silhouette_agrees_with_the_full_mesh(body, rig):
     assert abs(proxy.sum() / full.sum() - 1) < 0.5 * abs(bare_sil.sum() / full.sum() - 1)
 
 
+def test_rasteriser_writes_exactly_the_spans_it_computes():
+    """The kernel writes each span as 8-byte words of the image's buffer: against the same
+    spans (float32, the kernel's arithmetic) written pixel by pixel, the image is the same to
+    the pixel, at widths that are and are not multiples of 8 (words then run across rows), for
+    spans of one pixel to whole rows and triangles past every border."""
+    from tasks.body.silhouette import Rasteriser
+
+    f32 = np.float32
+
+    def spans(uv, faces, w, h):
+        img = np.zeros((h, w), np.uint8)
+        for f in faces:
+            a, b, c = (uv[i].astype(f32) for i in f)
+            y0 = max(int(np.ceil(min(a[1], b[1], c[1]) - f32(0.5))), 0)
+            y1 = min(int(np.floor(max(a[1], b[1], c[1]) - f32(0.5))), h - 1)
+            for y in range(y0, y1 + 1):
+                py = f32(y) + f32(0.5)
+                lo, hi = f32(1e30), f32(-1e30)
+                for p, q in ((a, b), (b, c), (c, a)):
+                    if (p[1] <= py <= q[1]) or (q[1] <= py <= p[1]):
+                        if q[1] != p[1]:
+                            x = p[0] + (py - p[1]) * (q[0] - p[0]) / (q[1] - p[1])
+                            lo, hi = min(lo, x), max(hi, x)
+                        else:
+                            lo, hi = min(lo, p[0], q[0]), max(hi, p[0], q[0])
+                x0 = max(int(np.ceil(lo - f32(0.5))), 0)
+                x1 = min(int(np.floor(hi - f32(0.5))), w - 1)
+                if x0 <= x1:
+                    img[y, x0:x1 + 1] = 1
+        return img
+
+    rng = np.random.default_rng(3)
+    for w, h in ((64, 24), (61, 23), (9, 7)):
+        for scale in (3.0, 0.3 * w):  # slivers a pixel or two wide, and triangles wider than the image
+            uv = rng.uniform(-0.2 * w, 1.2 * w, (60, 2)).astype(np.float32)
+            faces = rng.integers(0, 60, (40, 3))
+            faces[:, 1:] = faces[:, :1]  # each triangle small around its first corner
+            uv2 = np.concatenate([uv, uv + rng.normal(0, scale, uv.shape).astype(np.float32),
+                                  uv + rng.normal(0, scale, uv.shape).astype(np.float32)])
+            faces = np.stack([faces[:, 0], faces[:, 1] + 60, faces[:, 2] + 120], 1)
+            got = Rasteriser(faces, w, h, len(uv2))(uv2)
+            want = spans(uv2, faces, w, h)
+            assert want.sum() > 10 and np.array_equal(got, want), (w, h, scale)
+
+
 def test_rasteriser_fills_the_pixels_whose_centres_the_triangles_cover():
     """Against a point-in-triangle test at every pixel centre: the union of random, overlapping
     triangles of either winding (no even-odd holes), only the camera-facing ones with `cull`,
@@ -1126,7 +1171,8 @@ def test_kernel_poser_matches_numpy(rig):
         assert np.abs(kp.cap_p0 - (ref.cap_p0 + [0, 0, lift])).max() < 1e-12
         assert np.abs(kp.cap_p1 - (ref.cap_p1 + [0, 0, lift])).max() < 1e-12
         assert np.abs(kp.rot - ref.rot).max() < 1e-12
-        assert np.array_equal(kp.fill(), want)
+        kp.fill()
+        assert np.array_equal(kp.filled.image, want)
         pens.append(kp.penetration())
         assert abs(pens[-1] - poser.penetration(ref).sum()) < 1e-12
     assert max(pens) > 0.01  # random poses put limbs through the body: the test exercises the capsules

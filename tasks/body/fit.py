@@ -44,6 +44,7 @@ the proxy vertices (capsule proxies of the body parts, as SMPLify does).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -316,6 +317,8 @@ class Target:
         r = raster if raster is not None else self._raster
         if r is None:
             raise InputError("Target.last_mismatch: no silhouette has been filled yet")
+        if hasattr(r, "mismatch_with"):  # a held pose's union (tasks/body/kernels.py), counted without composing it
+            return r.mismatch_with(self.mask), r.box
         rows, cols = r.roi(self.rect)
         return mismatch(r.image[rows, cols], self.mask[rows, cols]), r.box
 
@@ -387,10 +390,16 @@ def contact_slide(height: np.ndarray, centre: np.ndarray, anchors: FootAnchors, 
     the other may swivel, drag or lift), and its cost counts, at most `cap` (a wrong anchor,
     or the support changing feet between two frames, costs no more). height (2,) [m] and
     centre (2, 2) [m] from `foot_state`; 0 where no foot stood."""
-    if not anchors.standing.any():
-        return 0.0
-    cost = np.linalg.norm(centre - anchors.centre, axis=1) + np.maximum(height - contact_m, 0.0)
-    return float(min(cost[anchors.standing].min(), cap))
+    # in Python floats (it runs every evaluation): the same operations in the same order as
+    # np.linalg.norm(centre - anchors.centre, axis=1) + np.maximum(height - contact_m, 0), to the bit
+    best = None
+    for f in (0, 1):
+        if anchors.standing[f]:
+            dx = float(centre[f][0]) - float(anchors.centre[f][0])
+            dy = float(centre[f][1]) - float(anchors.centre[f][1])
+            cost = math.sqrt(dx * dx + dy * dy) + max(float(height[f]) - contact_m, 0.0)
+            best = cost if best is None else min(best, cost)
+    return 0.0 if best is None else float(min(best, cap))
 
 
 class PoseEnergy:
@@ -456,15 +465,16 @@ class PoseEnergy:
             t = t + [0, 0, lift]
         return x, t, r, posed
 
-    def terms(self, x: np.ndarray) -> tuple[float, float, float, float, np.ndarray]:
+    def terms(self, x: np.ndarray, silhouette: bool = True) -> tuple[float, float, float, float, np.ndarray | None]:
         """(E, E_s, E_t, E_i, model silhouette) at parameters x; the silhouette is a buffer
-        the next call overwrites. Posed as `pose` does, in the kernels of tasks/body/kernels.py."""
+        the next call overwrites (None without `silhouette`: the optimisers need only E).
+        Posed as `pose` does, in the kernels of tasks/body/kernels.py."""
         self.evals += 1
         x = self._pinned(x)
         t, r = self.space.to_pose(x, 0.0)
         k = self.kernel
         k.pose(t, r)  # lifted onto the floor in its buffers, which the fill and the terms' kernel read
-        sil = k.fill()
+        k.fill()
         # the kernels' own fill: another mesh's `silhouette` call may have replaced the target's since
         e_s, (sx, sy, sw, sh) = self.target.last_mismatch(k.filled)
         e_s = float(e_s)
@@ -496,7 +506,7 @@ class PoseEnergy:
         if self.p.extent_weight > 0:
             bx, by, bw, bh = self.target.box
             e += self.p.extent_weight * (abs(sx - bx) + abs(sy - by) + abs(sx + sw - bx - bw) + abs(sy + sh - by - bh))
-        return e, e_s, e_t, e_i, sil
+        return e, e_s, e_t, e_i, (k.filled.image if silhouette else None)
 
     def hold(self, x: np.ndarray, idx) -> bool:
         """Until `release`, evaluate poses that differ from x only in the parameters `idx` by
@@ -523,7 +533,7 @@ class PoseEnergy:
         key = np.asarray(x, np.float64).tobytes()
         e = self._memo.get(key)
         if e is None:
-            e = self._memo[key] = self.terms(x)[0]
+            e = self._memo[key] = self.terms(x, silhouette=False)[0]
         return e
 
 

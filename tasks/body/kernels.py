@@ -16,6 +16,15 @@ keeps still the part of the body a block of the kinematic tree does not move, so
 block's evaluations skin, project, fill and test only the part it moves, to the same bits
 as a whole evaluation; and `PoseTerms` computes the energy's terms over the joints and feet
 (E_reach, the keypoint terms, the feet's state, E_balance's support polygon) in one launch.
+
+And three more (four yoga fits, 4,910 evaluations: 3.23 -> 1.94 s, the best of twelve runs
+of each on one machine; the fits the same to the bit): every recorded launch is packed into
+its ctypes arguments once instead of at every call (`replay` in tasks/body/silhouette.py);
+the penetration tests a vertex only against the capsules near its part of the body
+(`near_caps`: ~1,000 of ~33,000 vertex-capsule pairs), the others provably out of reach; and
+a held pose's silhouette is counted against the mask only inside the moving part's box,
+without composing the union (`_Union.mismatch_with`). The silhouette's spans are written as
+8-byte words (tasks/body/silhouette.py).
 """
 
 from __future__ import annotations
@@ -139,14 +148,45 @@ def _kernels():
             return wp.max(deepest, d)
 
         @wp.kernel
+        def near_caps(points: wp.array(dtype=wp.vec3d), gstart: wp.array(dtype=wp.int32), gverts: wp.array(dtype=wp.int32),
+                      p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d), greach: wp.array(dtype=wp.float64, ndim=2),
+                      count: wp.array(dtype=wp.int32), caps: wp.array(dtype=wp.int32, ndim=2)):
+            # the capsules that may hold a vertex of group g: those whose reach (the sphere about
+            # their middle that depth_in tests first) meets the sphere about the group's mean that
+            # holds all of its vertices, with 1 µm to spare; the rest fail depth_in's first test
+            # for every vertex of the group (triangle inequality), so skipping them changes nothing
+            g = wp.tid()
+            lo = gstart[g]
+            hi = gstart[g + 1]
+            centre = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+            for k in range(lo, hi):
+                centre = centre + points[gverts[k]]
+            centre = centre / wp.float64(hi - lo)
+            r = wp.float64(0.0)
+            for k in range(lo, hi):
+                r = wp.max(r, wp.length(points[gverts[k]] - centre))
+            m = int(0)
+            for c in range(p0.shape[0]):
+                e = greach[g, c]
+                if e >= wp.float64(0.0):
+                    if wp.length(centre - (p0[c] + p1[c]) * wp.float64(0.5)) < r + e + wp.float64(1.0e-6):
+                        caps[g, m] = c
+                        m += 1
+            count[g] = m
+
+        @wp.kernel
         def penetrate(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),
                       radius: wp.array(dtype=wp.float64), reach2: wp.array(dtype=wp.float64, ndim=2),
+                      group: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), caps: wp.array(dtype=wp.int32, ndim=2),
                       pen: wp.array(dtype=wp.float64)):
-            # the deepest a proxy vertex lies inside a capsule of another, non-touching part
+            # the deepest a proxy vertex lies inside a capsule of another, non-touching part (of
+            # the capsules near its group, near_caps: the others cannot hold it)
             i = wp.tid()
             x = points[i]
+            g = group[i]
             deepest = wp.float64(0.0)
-            for c in range(p0.shape[0]):
+            for k in range(count[g]):
+                c = caps[g, k]
                 deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
             if deepest > wp.float64(0.0):
                 wp.atomic_add(pen, 0, deepest)
@@ -183,19 +223,25 @@ def _kernels():
         def penetrate_held(points: wp.array(dtype=wp.vec3d), p0: wp.array(dtype=wp.vec3d), p1: wp.array(dtype=wp.vec3d),
                            radius: wp.array(dtype=wp.float64), reach2: wp.array(dtype=wp.float64, ndim=2),
                            moving: wp.array(dtype=wp.int32), held: wp.array(dtype=wp.float64),
-                           caps: wp.array(dtype=wp.int32), pen: wp.array(dtype=wp.float64)):
-            # `penetrate` with a held vertex's deepest over the held capsules already known
+                           cap_moves: wp.array(dtype=wp.int32), group: wp.array(dtype=wp.int32),
+                           count: wp.array(dtype=wp.int32), caps: wp.array(dtype=wp.int32, ndim=2),
+                           pen: wp.array(dtype=wp.float64)):
+            # `penetrate` with a held vertex's deepest over the held capsules already known (the
+            # capsules near its group, near_caps, as there)
             i = wp.tid()
             x = points[i]
+            g = group[i]
             deepest = wp.float64(0.0)
             if moving[i] != 0:
-                for c in range(p0.shape[0]):
+                for k in range(count[g]):
+                    c = caps[g, k]
                     deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
             else:
                 deepest = held[i]
-                for k in range(caps.shape[0]):
-                    c = caps[k]
-                    deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
+                for k in range(count[g]):
+                    c = caps[g, k]
+                    if cap_moves[c] != 0:
+                        deepest = depth_in(x, p0[c], p1[c], radius[c], reach2[i, c], deepest)
             if deepest > wp.float64(0.0):
                 wp.atomic_add(pen, 0, deepest)
 
@@ -376,8 +422,19 @@ def _kernels():
             out[12] = support(proxy, contact_m, margin, pts, hull)
 
 
-        _KERNELS = (fk, skin, lift_project, penetrate, skin_some, lift_project_some, deepest_of, penetrate_held, extras)
+        _KERNELS = (fk, skin, lift_project, penetrate, skin_some, lift_project_some, deepest_of, penetrate_held, extras,
+                    near_caps)
     return _KERNELS
+
+
+def _record(kernel, dim: int, inputs: list):
+    """The CPU launch of `kernel` over `dim` threads with `inputs`, recorded and packed once
+    (tasks/body/silhouette.py `replay`): calling it runs the kernel."""
+    import warp as wp
+
+    from tasks.body.silhouette import replay
+
+    return replay(wp.launch(kernel, dim=dim, device="cpu", record_cmd=True, inputs=inputs))
 
 
 class PoseTerms:
@@ -438,7 +495,7 @@ class PoseTerms:
 
         a_GR, a_Gt, a_joints, a_p0, a_p1, a_proxy, a_zmin, a_pen = kernel._arrays
         v2, v3 = wp.vec2d, wp.vec3d
-        self._cmd = wp.launch(extras, dim=1, device="cpu", record_cmd=True, inputs=[
+        self._cmd = _record(extras, 1, [
             a_joints, a_GR, a_proxy, wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()), int(chest),
             arr(arms_, wp.int32), float(behind), arr(kpj, wp.int32), arr(kpuv_, v2), arr(kpconf_, wp.float64), float(s2),
             arr(didx_, wp.int32), arr(dneed_, wp.float64), arr(dsign_, wp.float64), arr(pairs, wp.int32), arr(hoff, v3),
@@ -449,7 +506,7 @@ class PoseTerms:
 
     def __call__(self) -> np.ndarray:
         """The terms of the pose the kernel poser last posed (the buffer, overwritten by the next call)."""
-        self._cmd.launch()
+        self._cmd()
         return self.out
 
 
@@ -503,18 +560,36 @@ class KernelPoser:
         a_p0, a_p1, a_proxy = arr(self.cap_p0, v3), arr(self.cap_p1, v3), arr(self.proxy, v3)
         a_zmin, a_pen = arr(self._zmin, wp.float64), arr(self._pen, wp.float64)
         self._arrays = (a_GR, a_Gt, a_joints, a_p0, a_p1, a_proxy, a_zmin, a_pen)  # they wrap the numpy buffers
-        self._fk = wp.launch(fk, dim=1, device="cpu", record_cmd=True, inputs=[
+        self._fk = _record(fk, 1, [
             arr(self.rotvecs, v3), arr(heads, v3), arr(parents, wp.int32), arr(self.root, v3), arr(cap_joint, wp.int32),
             arr(c0, v3), arr(c1, v3), a_GR, a_Gt, a_joints, a_p0, a_p1, a_zmin, a_pen])
-        self._skin = wp.launch(skin, dim=P, device="cpu", record_cmd=True, inputs=[
+        self._skin = _record(skin, P, [
             arr(rest, v3), arr(start, wp.int32), arr(joint, wp.int32), arr(weight, wp.float64), a_GR, a_Gt, a_proxy, a_zmin])
-        self._pen_cmd = wp.launch(penetrate, dim=P, device="cpu", record_cmd=True, inputs=[
-            a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), a_pen])
+        # the proxy's vertices grouped by the joint that weighs most in their skinning, and the
+        # reach of each capsule over each group (-1 where no vertex of the group counts it):
+        # near_caps lists per evaluation the capsules near each group, which alone the
+        # penetration tests (on two yoga frames 700-1,800 of the 32,890 vertex-capsule pairs)
+        vgroup = np.unique(np.argmax(w, axis=1), return_inverse=True)[1].astype(np.int32)
+        G = int(vgroup.max()) + 1
+        gverts = np.argsort(vgroup, kind="stable").astype(np.int32)
+        gstart = np.zeros(G + 1, np.int32)
+        gstart[1:] = np.cumsum(np.bincount(vgroup, minlength=G))
+        counts_any = np.zeros((G, C), bool)
+        np.logical_or.at(counts_any, vgroup, np.asarray(poser._reach_or_never) >= 0)
+        greach = np.where(counts_any, np.asarray(poser.cap_reach, np.float64)[None], -1.0)
+        self._near = [vgroup, gverts, gstart, np.ascontiguousarray(greach, np.float64), np.zeros(G, np.int32),
+                      np.zeros((G, C), np.int32)]
+        a_group, a_count, a_caps = arr(vgroup, wp.int32), arr(self._near[4], wp.int32), arr(self._near[5], wp.int32)
+        self._near_arrays = (a_group, a_count, a_caps)
+        self._near_cmd = _record(_kernels()[9], G, [
+            a_proxy, arr(gstart, wp.int32), arr(gverts, wp.int32), a_p0, a_p1, arr(self._near[3], wp.float64), a_count, a_caps])
+        self._pen_cmd = _record(penetrate, P, [
+            a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), a_group, a_count, a_caps, a_pen])
         # far-off points (behind the camera) clamped a few images away, as Rasteriser does
         self._project = None
         self._view = view
         if raster is not None:
-            self._project = wp.launch(lift_project, dim=P, device="cpu", record_cmd=True, inputs=[
+            self._project = _record(lift_project, P, [
                 a_proxy, a_zmin, int(self.floor), wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()),
                 -4.0 * raster.width, 5.0 * raster.width, raster._w[0]])
 
@@ -529,11 +604,11 @@ class KernelPoser:
         (`hold`) and this pose moves only the rest, only the rest is skinned and projected."""
         self.rotvecs[:] = rotvecs
         self.root[0] = root_translation
-        self._fk.launch()
+        self._fk()
         h = self._held
         self._last_held = False
         if h is not None and np.array_equal(self.root[0], h.root) and np.array_equal(self.rotvecs[h.still], h.rotvecs):
-            h.skin.launch()  # the moving vertices' minimum into the zmin that fk cleared
+            h.skin()  # the moving vertices' minimum into the zmin that fk cleared
             zmin = min(float(self._zmin[0]), h.zmin_still)
             if not self.floor or zmin == h.zmin:
                 if h.dirty:  # a whole evaluation since moved the held vertices with another lift
@@ -541,14 +616,14 @@ class KernelPoser:
                     h.dirty = False
                 self.raster._uv[h.edge] = h.uv[h.edge]  # the points the moving faces share with the held ones
                 self._zmin[0] = zmin
-                h.project.launch()
+                h.project()
                 self._last_held = True
                 return self._lift()
         if h is not None:
             h.dirty = True  # posed whole (another part moved, or the floor): the held vertices move too
-        self._skin.launch()
+        self._skin()
         if self._project is not None:
-            self._project.launch()  # lifts the proxy in place
+            self._project()  # lifts the proxy in place
             return self._lift()
         lift = self._lift()
         if self.floor:
@@ -567,20 +642,22 @@ class KernelPoser:
     def penetration(self) -> float:
         """Σ_p d_p [m] of the pose last posed (`Poser.penetration(...).sum()`)."""
         self._pen[0] = 0.0
-        (self._held.penetrate if self._last_held else self._pen_cmd).launch()
+        self._near_cmd()
+        (self._held.penetrate if self._last_held else self._pen_cmd)()
         return float(self._pen[0])
 
-    def fill(self) -> np.ndarray:
-        """The silhouette of the pose last posed (the rasteriser's buffer, or while a part is
-        held and the pose moved only the rest, the union of the held part's and the rest's)."""
+    def fill(self) -> None:
+        """Fill the silhouette of the pose last posed into `filled`: the rasteriser, or while a
+        part is held and the pose moved only the rest, the union of the held part's and the
+        rest's (its `.image` composed when asked for)."""
         if not self._last_held:
             self.filled = self.raster
-            return self.raster.fill_projected()
+            self.raster.fill_projected()
+            return
         h = self._held
         h.moving_r.fill_projected()
         h.union.compose(h.still_r, h.moving_r)
         self.filled = h.union
-        return h.union.image
 
     def hold(self, root_translation: np.ndarray, rotvecs: np.ndarray, moving: np.ndarray) -> bool:
         """Pose (root_translation (3,) [m], rotvecs (J, 3) [rad]) and keep still what the joints
@@ -612,11 +689,11 @@ class KernelPoser:
         # the held pose, posed whole, its still vertices' lowest point before the lift
         self.rotvecs[:] = rotvecs
         self.root[0] = root_translation
-        self._fk.launch()
-        self._skin.launch()
+        self._fk()
+        self._skin()
         zmin = float(self._zmin[0])
         zmin_still = float(self.proxy[~vmove, 2].min()) if (~vmove).any() else np.inf
-        self._project.launch()
+        self._project()
         self._lift()
         import warp as wp
 
@@ -633,9 +710,8 @@ class KernelPoser:
         which = np.flatnonzero(vmove).astype(np.int32)
         cmove = move[np.asarray(poser.cap_joint)]
         still_caps = np.flatnonzero(~cmove).astype(np.int32)
-        moving_caps = np.flatnonzero(cmove).astype(np.int32)
         deep = np.zeros(len(vmove))
-        keep = [which, still_caps, moving_caps, vmove.astype(np.int32), deep]
+        keep = [which, still_caps, vmove.astype(np.int32), deep, cmove.astype(np.int32)]
 
         def arr(a, dtype):
             return wp.array(a, dtype=dtype, device="cpu", copy=False)
@@ -649,15 +725,15 @@ class KernelPoser:
             root=self.root[0].copy(), rotvecs=self.rotvecs[~move].copy(), still=~move, still_v=~vmove,
             zmin=zmin, zmin_still=zmin_still, proxy=self.proxy.copy(), uv=r._uv.copy(), edge=edge,
             still_r=still_r, moving_r=moving_r, union=_Union(r.height, r.width), keep=keep,
-            skin=wp.launch(skin_some, dim=len(which), device="cpu", record_cmd=True, inputs=[
+            skin=_record(skin_some, len(which), [
                 arr(rest, v3), arr(start, wp.int32), arr(joint, wp.int32), arr(weight, wp.float64), a_GR, a_Gt,
                 arr(which, wp.int32), a_proxy, a_zmin]),
-            project=wp.launch(lift_project_some, dim=len(which), device="cpu", record_cmd=True, inputs=[
+            project=_record(lift_project_some, len(which), [
                 a_proxy, a_zmin, int(self.floor), wp.mat33d(*view.R.ravel()), v3(*view.t), wp.mat33d(*view.K.ravel()),
                 -4.0 * r.width, 5.0 * r.width, arr(which, wp.int32), r._w[0]]),
-            penetrate=wp.launch(penetrate_held, dim=len(vmove), device="cpu", record_cmd=True, inputs=[
-                a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), arr(keep[3], wp.int32),
-                arr(deep, wp.float64), arr(moving_caps, wp.int32), a_pen]))
+            penetrate=_record(penetrate_held, len(vmove), [
+                a_proxy, a_p0, a_p1, arr(radius, wp.float64), arr(reach, wp.float64), arr(keep[2], wp.int32),
+                arr(deep, wp.float64), arr(keep[4], wp.int32), *self._near_arrays, a_pen]))
         return True
 
     def release(self) -> None:
@@ -667,21 +743,60 @@ class KernelPoser:
 
 
 class _Union:
-    """The union of two rasterisers' fills, (height, width) uint8 {0, 1}, with its box (x, y,
-    w, h); like a Rasteriser's, only the last box is cleared before the next one."""
+    """The union of the held part's fill (`still`, filled once per hold) and the moving part's
+    (refilled every evaluation), (height, width) uint8 {0, 1}, with its box (x, y, w, h).
+
+    The image is composed only when asked for (`image`): the pose energy needs only its box
+    and its mismatch against the target's mask (`mismatch_with`), which is the still part's
+    mismatch, counted once per hold, corrected inside the moving part's box - the same count
+    as over the composed image, for a fraction of the pixels."""
 
     def __init__(self, height: int, width: int) -> None:
-        self.image = np.zeros((height, width), np.uint8)
+        self._image = np.zeros((height, width), np.uint8)
+        self._drawn = (0, 0, 0, 0)  # the box of what _image holds now
+        self._fresh = True
+        self._parts = None
+        self._still = None  # (mask, still XOR mask, its count) for the last mask asked about
         self.box = (0, 0, 0, 0)
 
-    def compose(self, a, b) -> None:
-        from tasks.body.silhouette import box_union, box_window
+    def compose(self, still, moving) -> None:
+        """The union of `still` and `moving` (Rasterisers) as they are now."""
+        from tasks.body.silhouette import box_union
 
-        x, y, w, h = self.box
-        self.image[y:y + h, x:x + w] = 0
-        self.box = box_union(a.box, b.box)
-        rows, cols = box_window(self.box)
-        np.bitwise_or(a.image[rows, cols], b.image[rows, cols], out=self.image[rows, cols])
+        self._parts = (still, moving)
+        self.box = box_union(still.box, moving.box)
+        self._fresh = False
+
+    @property
+    def image(self) -> np.ndarray:
+        """The composed union (a buffer, overwritten by a later composition); only the last box
+        is cleared before the next one."""
+        if not self._fresh:
+            from tasks.body.silhouette import box_window
+
+            x, y, w, h = self._drawn
+            self._image[y:y + h, x:x + w] = 0
+            rows, cols = box_window(self.box)
+            a, b = self._parts
+            np.bitwise_or(a.image[rows, cols], b.image[rows, cols], out=self._image[rows, cols])
+            self._drawn, self._fresh = self.box, True
+        return self._image
+
+    def mismatch_with(self, mask: np.ndarray) -> int:
+        """E_s: the pixels where the union and `mask` (height, width) uint8 {0, 1} differ."""
+        import cv2
+
+        still, moving = self._parts
+        if self._still is None or self._still[0] is not mask:
+            diff = cv2.bitwise_xor(still.image, mask)
+            self._still = (mask, diff, cv2.countNonZero(diff))
+        _, diff, total = self._still
+        x, y, w, h = moving.box
+        if w <= 0 or h <= 0:
+            return total
+        rows, cols = slice(y, y + h), slice(x, x + w)  # outside it the union is the still part
+        now = cv2.bitwise_xor(cv2.bitwise_or(still.image[rows, cols], moving.image[rows, cols]), mask[rows, cols])
+        return total - cv2.countNonZero(diff[rows, cols]) + cv2.countNonZero(now)
 
     def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
         from tasks.body.silhouette import box_window

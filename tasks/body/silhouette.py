@@ -7,11 +7,15 @@ inside when its centre lies in one of them (edges included). A small warp kernel
 one span per triangle and row, on the CPU: a single `cv2.fillPoly` over a mesh fills
 even-odd, so overlapping triangles would punch holes into it, and a `cv2.fillConvexPoly` call
 per triangle spent ~5 µs of call overhead on each of the ~1,200 front-facing ones (half of a
-pose fit's time), and draws half a pixel wider than the triangles.
+pose fit's time), and draws half a pixel wider than the triangles. A span is written eight
+pixels at a time, as 8-byte words of the image's buffer (the buffer padded to whole words):
+byte by byte, the stores were ~40 % of a fill.
 """
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +33,34 @@ def _quiet(wp) -> None:
 
     wp.config.quiet = True
     wp.config.log_level = max(int(wp.config.log_level), logging.WARNING)
+
+
+def replay(cmd) -> "Callable[[], None]":
+    """A callable running the recorded CPU launch `cmd` (`wp.launch(..., record_cmd=True)`).
+
+    `cmd.launch()` packs every argument into a fresh ctypes structure on each call, ~0.3 µs a
+    field (the pose energy's terms kernel has 37 of them; ~30 µs of a 0.55 ms evaluation in
+    all). The arguments of a recorded launch never change, so the structure is packed once
+    here, by warp's own packing, and the kernel's entry point called with it. Where this
+    warp does not have that packing (another version), the recorded launch itself is
+    returned."""
+    import ctypes
+
+    try:
+        from warp._src.context import _build_cpu_args_structs
+
+        if not cmd.device.is_cpu or cmd.adjoint or cmd.block_dim > 1:
+            return cmd.launch
+        args, _ = _build_cpu_args_structs(cmd.kernel, cmd.hooks, cmd.params, False)
+        forward, bounds, packed = cmd.hooks.forward, ctypes.byref(cmd.params[0]), ctypes.byref(args)
+    except (ImportError, AttributeError, TypeError):
+        return cmd.launch
+
+    def run() -> None:
+        forward(bounds, packed)
+
+    run.keep = (cmd, args)  # the launch (its module and arrays) and the packed arguments stay alive
+    return run
 
 
 def _kernel():
@@ -55,8 +87,10 @@ def _kernel():
             return wp.vec2(lo, hi)
 
         @wp.kernel
-        def fill(uv: wp.array(dtype=wp.vec2), faces: wp.array(dtype=wp.int32, ndim=2), cull: int,
-                 img: wp.array(dtype=wp.uint8, ndim=2), box: wp.array(dtype=wp.int32)):
+        def fill(uv: wp.array(dtype=wp.vec2), faces: wp.array(dtype=wp.int32, ndim=2), cull: int, h: int, w: int,
+                 words: wp.array(dtype=wp.uint64), box: wp.array(dtype=wp.int32)):
+            # img (h, w) uint8, row-major, is the first h * w bytes of `words`; byte i of a
+            # word is its bits 8i..8i+7 (little-endian, as every CPU warp runs on)
             k = wp.tid()
             a = uv[faces[k, 0]]
             b = uv[faces[k, 1]]
@@ -64,8 +98,7 @@ def _kernel():
             if cull != 0:
                 if (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]) <= 0.0:
                     return
-            h = img.shape[0]
-            w = img.shape[1]
+            ones = wp.uint64(0x0101010101010101)
             y0 = wp.max(int(wp.ceil(wp.min(wp.min(a[1], b[1]), c[1]) - 0.5)), 0)
             y1 = wp.min(int(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]) - 0.5)), h - 1)
             # the filled pixels' bounding box (x min, y min, x max, y max): this triangle's, then
@@ -87,8 +120,21 @@ def _kernel():
                     by0 = wp.min(by0, y)
                     bx1 = wp.max(bx1, x1)
                     by1 = wp.max(by1, y)
-                for x in range(x0, x1 + 1):
-                    img[y, x] = wp.uint8(1)
+                    # bytes y w + x0 .. y w + x1 set to 1: the words they lie in, the first and
+                    # last of them only in part
+                    b0 = y * w + x0
+                    b1 = y * w + x1
+                    w0 = b0 >> 3
+                    w1 = b1 >> 3
+                    head = ones << wp.uint64(8 * (b0 & 7))
+                    tail = ones >> wp.uint64(8 * (7 - (b1 & 7)))
+                    if w0 == w1:
+                        words[w0] = words[w0] | (head & tail)
+                    else:
+                        words[w0] = words[w0] | head
+                        for i in range(w0 + 1, w1):
+                            words[i] = ones
+                        words[w1] = words[w1] | tail
             if bx1 >= 0:
                 wp.atomic_min(box, 0, bx0)
                 wp.atomic_min(box, 1, by0)
@@ -101,6 +147,14 @@ def _kernel():
 
 def box_union(*boxes: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
     """The smallest box (x, y, w, h) holding `boxes` ((0, 0, 0, 0): empty, and empty ones skipped)."""
+    if len(boxes) == 2:  # the pose energy's case, twice an evaluation: without the generators
+        (ax, ay, aw, ah), (bx, by, bw, bh) = boxes
+        if aw <= 0 or ah <= 0:
+            return (bx, by, bw, bh) if bw > 0 and bh > 0 else (0, 0, 0, 0)
+        if bw <= 0 or bh <= 0:
+            return (ax, ay, aw, ah)
+        x0, y0 = min(ax, bx), min(ay, by)
+        return (x0, y0, max(ax + aw, bx + bw) - x0, max(ay + ah, by + bh) - y0)
     some = [b for b in boxes if b[2] > 0 and b[3] > 0]
     if not some:
         return (0, 0, 0, 0)
@@ -138,17 +192,21 @@ class Rasteriser:
             raise InputError(f"rasterise: faces must be (Q, 3), got {f.shape}")
         if len(f) and (f.min() < 0 or f.max() >= points):
             raise InputError(f"rasterise: faces index points 0..{points - 1}, got indices {f.min()}..{f.max()}")
+        if sys.byteorder != "little":  # the kernel writes bytes as parts of little-endian words
+            raise InputError(f"rasterise: needs a little-endian CPU, this one is {sys.byteorder}-endian")
         self.width, self.height, self.points, self.cull = int(width), int(height), int(points), bool(cull)
-        self.image = np.zeros((self.height, self.width), np.uint8)
+        n = self.height * self.width
+        self._words = np.zeros(-(-n // 8), np.uint64)  # the image's bytes, padded to whole words
+        self.image = self._words.view(np.uint8)[:n].reshape(self.height, self.width)
         self._uv = share._uv if share is not None else np.zeros((self.points, 2), np.float32)
         self._faces = f
         self._box = np.zeros(4, np.int32)
         self._w = (share._w[0] if share is not None else wp.array(self._uv, dtype=wp.vec2, device="cpu", copy=False),
                    wp.array(self._faces, dtype=wp.int32, device="cpu", copy=False),
-                   wp.array(self.image, dtype=wp.uint8, device="cpu", copy=False),
+                   wp.array(self._words, dtype=wp.uint64, device="cpu", copy=False),
                    wp.array(self._box, dtype=wp.int32, device="cpu", copy=False))
-        self._cmd = (wp.launch(_kernel(), dim=len(f), inputs=[self._w[0], self._w[1], int(self.cull), self._w[2], self._w[3]],
-                               device="cpu", record_cmd=True) if len(f) else None)
+        self._cmd = (replay(wp.launch(_kernel(), dim=len(f), device="cpu", record_cmd=True, inputs=[
+            self._w[0], self._w[1], int(self.cull), self.height, self.width, self._w[2], self._w[3]])) if len(f) else None)
         self.box = (0, 0, 0, 0)
 
     def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
@@ -173,7 +231,7 @@ class Rasteriser:
         self.image[y:y + h, x:x + w] = 0  # everything else is still clear
         self._box[:] = (self.width, self.height, -1, -1)
         if self._cmd is not None:
-            self._cmd.launch()
+            self._cmd()
         x0, y0, x1, y1 = (int(v) for v in self._box)
         self.box = (x0, y0, x1 - x0 + 1, y1 - y0 + 1) if x1 >= x0 else (0, 0, 0, 0)
         return self.image
