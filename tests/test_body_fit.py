@@ -87,6 +87,35 @@ def test_proxy_silhouette_agrees_with_the_full_mesh(body, rig):
     assert abs(proxy.sum() / full.sum() - 1) < 0.5 * abs(bare_sil.sum() / full.sum() - 1)
 
 
+def test_replayed_launch_runs_the_recorded_kernel_and_falls_back_without_warps_packing(monkeypatch):
+    """`replay` of a recorded CPU launch runs it on the buffers it was recorded with (every call
+    sees their current contents), and where this warp lacks the packing it uses, it is the
+    recorded launch itself."""
+    import warp as wp
+
+    import warp._src.context as wctx
+    from tasks.body.silhouette import _quiet, replay
+
+    _quiet(wp)
+
+    @wp.kernel
+    def twice(a: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+        i = wp.tid()
+        out[i] = a[i] * wp.float64(2.0)
+
+    a, out = np.arange(5.0), np.zeros(5)
+    cmd = wp.launch(twice, dim=5, device="cpu", record_cmd=True,
+                    inputs=[wp.array(a, dtype=wp.float64, device="cpu", copy=False),
+                            wp.array(out, dtype=wp.float64, device="cpu", copy=False)])
+    run = replay(cmd)
+    assert run != cmd.launch
+    a[:] = [1, 2, 3, 4, 5]
+    run()
+    assert np.array_equal(out, [2, 4, 6, 8, 10])
+    monkeypatch.delattr(wctx, "_build_cpu_args_structs")
+    assert replay(cmd) == cmd.launch
+
+
 def test_rasteriser_writes_exactly_the_spans_it_computes():
     """The kernel writes each span as 8-byte words of the image's buffer: against the same
     spans (float32, the kernel's arithmetic) written pixel by pixel, the image is the same to
