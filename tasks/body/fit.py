@@ -317,10 +317,7 @@ class Target:
         r = raster if raster is not None else self._raster
         if r is None:
             raise InputError("Target.last_mismatch: no silhouette has been filled yet")
-        if hasattr(r, "mismatch_with"):  # a held pose's union (tasks/body/kernels.py), counted without composing it
-            return r.mismatch_with(self.mask), r.box
-        rows, cols = r.roi(self.rect)
-        return mismatch(r.image[rows, cols], self.mask[rows, cols]), r.box
+        return r.mismatch_with(self.mask, self.rect), r.box  # a Rasteriser, or a held pose's union (tasks/body/kernels.py)
 
 
 _ARMS = tuple((INDEX[f"upperarm01.{s}"], INDEX[f"lowerarm01.{s}"], INDEX[f"wrist.{s}"]) for s in "LR")

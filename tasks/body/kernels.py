@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from schemas.errors import InputError
@@ -596,7 +597,7 @@ class KernelPoser:
         self._poser = poser
         self._held: _Held | None = None
         self._last_held = False
-        self.filled = raster  # what the last `fill` filled: .image, .box, .roi (a Rasteriser or the held union)
+        self.filled = raster  # what the last `fill` filled: .image, .box, .mismatch_with (a Rasteriser or the held union)
 
     def pose(self, root_translation: np.ndarray, rotvecs: np.ndarray) -> float:
         """Pose (and, with a rasteriser, project) the proxy; returns the floor's lift [m] (0
@@ -782,10 +783,9 @@ class _Union:
             self._drawn, self._fresh = self.box, True
         return self._image
 
-    def mismatch_with(self, mask: np.ndarray) -> int:
-        """E_s: the pixels where the union and `mask` (height, width) uint8 {0, 1} differ."""
-        import cv2
-
+    def mismatch_with(self, mask: np.ndarray, rect: tuple[int, int, int, int]) -> int:
+        """E_s: the pixels where the union and `mask` (height, width) uint8 {0, 1} differ (as
+        `Rasteriser.mismatch_with`; the mask's box `rect` is not needed here)."""
         still, moving = self._parts
         if self._still is None or self._still[0] is not mask:
             diff = cv2.bitwise_xor(still.image, mask)
@@ -797,11 +797,6 @@ class _Union:
         rows, cols = slice(y, y + h), slice(x, x + w)  # outside it the union is the still part
         now = cv2.bitwise_xor(cv2.bitwise_or(still.image[rows, cols], moving.image[rows, cols]), mask[rows, cols])
         return total - cv2.countNonZero(diff[rows, cols]) + cv2.countNonZero(now)
-
-    def roi(self, other: tuple[int, int, int, int]) -> tuple[slice, slice]:
-        from tasks.body.silhouette import box_window
-
-        return box_window(self.box, other)
 
 
 @dataclass

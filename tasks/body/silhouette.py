@@ -214,6 +214,12 @@ class Rasteriser:
         w, h), outside which both are empty."""
         return box_window(self.box, other)
 
+    def mismatch_with(self, mask: np.ndarray, rect: tuple[int, int, int, int]) -> int:
+        """E_s of the last fill against `mask` (height, width) uint8 {0, 1}, whose pixels lie in
+        `rect` (x, y, w, h): the pixels where they differ, counted in the window of the two boxes."""
+        rows, cols = self.roi(rect)
+        return mismatch(self.image[rows, cols], mask[rows, cols])
+
     def __call__(self, uv: np.ndarray) -> np.ndarray:
         """The filled image for pixel positions `uv` (P, 2) (pixel (0, 0)'s centre at (0.5,
         0.5)); the returned array is this rasteriser's buffer, overwritten by the next call."""
